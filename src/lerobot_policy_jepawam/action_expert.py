@@ -1,0 +1,102 @@
+"""Flow-matching DiT action expert A_psi (paper §3.2, StarVLA/GR00T layout as in the authors' code).
+
+Token sequence into the DiT: [proprio state (1), learnable future tokens (32), noisy actions (H)];
+even blocks cross-attend to the 64 placeholder states C_t, odd blocks self-attend, all under adaptive
+LayerNorm on the discretised flow time. Convention: t = 0 is noise, t = 1 is data,
+a_t = (1 - t) eps + t a, with t = (s - u) / s, u ~ Beta(1.5, 1), s = 0.999.
+
+The DiT blocks and the action encoder are LeRobot's (`vla_jepa.action_head`); what JEPA-WAM adds
+is the state dropout of the authors' head and x-prediction (the paper's RoboTwin objective).
+"""
+
+from collections import OrderedDict
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from lerobot.policies.vla_jepa.action_head import DiT, ActionEncoder
+from torch import Tensor, nn
+from torch.distributions import Beta
+
+
+def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    return nn.Sequential(OrderedDict(
+        [("layer1", nn.Linear(in_dim, hidden)), ("relu", nn.ReLU()), ("layer2", nn.Linear(hidden, out_dim))]
+    ))
+
+
+class FlowMatchingActionExpert(nn.Module):
+    def __init__(self, config, condition_dim: int):
+        super().__init__()
+        inner = config.action_expert_heads * config.action_expert_head_dim
+        hidden = config.action_expert_hidden_size
+        self.horizon = config.chunk_size
+        self.action_dim = config.action_dim
+        self.prediction = config.action_prediction
+        self.num_buckets = config.num_timestep_buckets
+        self.num_inference_steps = config.num_inference_steps
+        self.time_scale = config.flow_time_scale
+        self.beta = (config.flow_beta_alpha, config.flow_beta_beta)
+
+        self.model = DiT(
+            num_attention_heads=config.action_expert_heads,
+            attention_head_dim=config.action_expert_head_dim,
+            output_dim=hidden,
+            num_layers=config.action_expert_layers,
+            dropout=config.action_expert_dropout,
+            cross_attention_dim=condition_dim,
+        )
+        self.state_encoder = _mlp(config.state_dim, hidden, inner)
+        self.state_dropout = nn.Dropout(config.state_dropout)
+        self.future_tokens = nn.Embedding(config.num_future_tokens, inner)
+        nn.init.normal_(self.future_tokens.weight, std=0.02)
+        self.action_encoder = ActionEncoder(config.action_dim, inner)
+        self.position_embedding = nn.Embedding(max(1024, config.chunk_size), inner)
+        self.action_decoder = _mlp(hidden, hidden, config.action_dim)
+
+    def sample_time(self, batch_size: int, device: torch.device) -> Tensor:
+        u = Beta(*self.beta).sample((batch_size,)).to(device)
+        return (self.time_scale - u) / self.time_scale
+
+    def _output(self, noisy: Tensor, t: Tensor, state: Tensor, context: Tensor) -> Tensor:
+        """Raw head output at flow time t (B,): velocity, or clean actions under x-prediction."""
+        bucket = (t * self.num_buckets).long()
+        b = noisy.shape[0]
+        actions = self.action_encoder(noisy, bucket)
+        actions = actions + self.position_embedding.weight[: noisy.shape[1]]
+        tokens = torch.cat([
+            self.state_dropout(self.state_encoder(state)).unsqueeze(1),
+            self.future_tokens.weight.unsqueeze(0).expand(b, -1, -1),
+            actions,
+        ], dim=1)
+        out = self.model(hidden_states=tokens, encoder_hidden_states=context, timestep=bucket)
+        return self.action_decoder(out[:, -noisy.shape[1]:])
+
+    def loss(self, context: Tensor, state: Tensor, actions: Tensor, action_is_pad: Tensor | None) -> Tensor:
+        """L_act: MSE to the velocity a - eps (or to a under x-prediction), over unpadded chunk steps."""
+        noise = torch.randn_like(actions)
+        t = self.sample_time(actions.shape[0], actions.device).to(actions.dtype)
+        noisy = (1 - t[:, None, None]) * noise + t[:, None, None] * actions
+        target = actions - noise if self.prediction == "velocity" else actions
+        err = F.mse_loss(self._output(noisy, t, state, context).float(), target.float(), reduction="none")
+        if action_is_pad is None:
+            return err.mean()
+        valid = (~action_is_pad).unsqueeze(-1).to(err.dtype)
+        return (err * valid).sum() / (valid.sum() * err.shape[-1]).clamp_min(1)
+
+    def velocity(self, noisy: Tensor, t: Tensor, state: Tensor, context: Tensor) -> Tensor:
+        out = self._output(noisy, t, state, context)
+        if self.prediction == "velocity":
+            return out
+        # x-prediction: the flow's velocity toward the predicted clean chunk, (x̂ - a_t) / (1 - t).
+        return (out - noisy) / (1 - t)[:, None, None]
+
+    def sample(self, context: Tensor, state: Tensor, noise: Tensor | None = None) -> Tensor:
+        """Euler integration from noise (t = 0) to actions (t = 1) in `num_inference_steps` steps."""
+        b = context.shape[0]
+        x = noise if noise is not None else torch.randn(b, self.horizon, self.action_dim, device=context.device)
+        x = x.to(context.dtype)
+        dt = 1.0 / self.num_inference_steps
+        for k in range(self.num_inference_steps):
+            t = torch.full((b,), k * dt, device=context.device, dtype=x.dtype)
+            x = x + dt * self.velocity(x, t, state, context)
+        return x

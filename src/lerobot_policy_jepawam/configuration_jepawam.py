@@ -1,0 +1,197 @@
+"""Configuration of JEPA-WAM ("Latent World Action Models in V-JEPA space", AAAI-27).
+
+Defaults are the paper's LIBERO setting (appendix A-B). Where the authors' public release differs, a
+preset or a field documents it: `--policy.preset=libero_release` is their H=20 open-loop chunk,
+`--policy.preset=robotwin` the paper's RoboTwin 2.0 setting.
+"""
+
+from dataclasses import dataclass, field, fields
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType, NormalizationMode
+from lerobot.optim.optimizers import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from .vjepa import OFFICIAL_CHECKPOINTS, VJEPA_PRESETS
+
+# A preset fills in the fields the user left at their defaults; values set on the command line win.
+PRESETS: dict[str, dict] = {
+    "libero": {},
+    # The authors' released LIBERO checkpoint predicts and executes 20 actions per chunk.
+    "libero_release": {"chunk_size": 20, "n_action_steps": 20},
+    # Paper appendix B.2: one head camera and two wrist cameras, 14-D bimanual actions, x-prediction.
+    "robotwin": {
+        "camera_keys": [
+            "observation.images.head_camera",
+            "observation.images.left_camera",
+            "observation.images.right_camera",
+        ],
+        "chunk_size": 50,
+        "n_action_steps": 50,
+        "future_offset": 50,
+        "action_prediction": "x",
+    },
+}
+
+
+@PreTrainedConfig.register_subclass("jepa_wam")
+@dataclass
+class JepaWamConfig(PreTrainedConfig):
+    preset: str | None = None
+
+    # Observation / action interface. `camera_keys` fixes the view order of Z_t and of the target.
+    camera_keys: list[str] = field(
+        default_factory=lambda: ["observation.images.image", "observation.images.image2"]
+    )
+    n_obs_steps: int = 1
+    chunk_size: int = 8  # H; the authors' release uses 20 (preset `libero_release`)
+    n_action_steps: int = 8
+    future_offset: int = 31  # δ in frames: 31 for LIBERO, 50 for RoboTwin
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,  # the encoder applies ImageNet statistics itself
+            "STATE": NormalizationMode.QUANTILES,  # q01/q99 -> [-1, 1], as the authors
+            "ACTION": NormalizationMode.QUANTILES,
+        }
+    )
+
+    # Frozen V-JEPA 2.1 encoder: a preset of `vjepa.VJEPA_PRESETS` and an official `.pt` (path or URL).
+    vjepa_preset: str = "vit_large"
+    vjepa_checkpoint: str | None = OFFICIAL_CHECKPOINTS["vit_large"]
+    vjepa_allow_pickle: bool = False
+
+    # Shared predictor: projector + Qwen2.5 (hub id or local dir with config, weights and tokenizer).
+    qwen_model: str = "Qwen/Qwen2.5-0.5B"
+    # Prismatic vision-language initialisation (`torch.load(f)["model"]` with `projector` and
+    # `llm_backbone`). With it the projector and base Qwen are frozen, as in the paper; without it the
+    # projector is trained, since a frozen random projector would leave the predictor blind.
+    vlm_checkpoint: str | None = None
+    use_lora: bool = True  # False fine-tunes the whole Qwen backbone
+    lora_rank: int = 32
+    lora_alpha: int = 64
+    lora_dropout: float = 0.1
+    num_action_placeholders: int = 64
+    # The authors' placeholder: 64 copies of this (frozen) Qwen embedding row, told apart by position.
+    action_placeholder_token_id: int = 151386
+    max_prompt_tokens: int = 128
+
+    # Transition head G_phi and the weight of its loss.
+    transition_hidden_dim: int = 2048
+    transition_loss_weight: float = 0.5
+
+    # DiT-L flow-matching action expert (StarVLA / GR00T layout).
+    action_expert_layers: int = 16
+    action_expert_heads: int = 32
+    action_expert_head_dim: int = 48
+    action_expert_hidden_size: int = 1024
+    action_expert_dropout: float = 0.2
+    num_future_tokens: int = 32
+    state_dropout: float = 0.5
+    action_prediction: str = "velocity"  # "velocity" (paper default) or "x" (clean actions; RoboTwin)
+    flow_beta_alpha: float = 1.5
+    flow_beta_beta: float = 1.0
+    flow_time_scale: float = 0.999
+    num_timestep_buckets: int = 1000
+    num_inference_steps: int = 4
+
+    # Training (paper appendix A.3). `dtype` sets lerobot-train's mixed precision.
+    dtype: str = "bfloat16"
+    optimizer_lr: float = 2e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 0.0
+    optimizer_grad_clip_norm: float = 1.0
+    scheduler_warmup_steps: int = 1_800  # 3% of 60k; lerobot rescales both for shorter runs
+    scheduler_decay_steps: int = 60_000
+    scheduler_decay_lr: float = 1e-5
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._apply_preset()
+        if self.vjepa_preset not in VJEPA_PRESETS:
+            raise ValueError(f"`vjepa_preset` must be one of {sorted(VJEPA_PRESETS)}, got {self.vjepa_preset!r}")
+        if self.action_prediction not in ("velocity", "x"):
+            raise ValueError(f"`action_prediction` must be 'velocity' or 'x', got {self.action_prediction!r}")
+        if self.dtype not in ("bfloat16", "float16", "float32"):
+            raise ValueError(f"`dtype` must be bfloat16, float16 or float32, got {self.dtype!r}")
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(
+                f"`n_action_steps` ({self.n_action_steps}) must be between 1 and `chunk_size` ({self.chunk_size})"
+            )
+        if self.future_offset < 1:
+            raise ValueError(f"`future_offset` (δ) must be a positive number of frames, got {self.future_offset}")
+        if not self.camera_keys:
+            raise ValueError("`camera_keys` must name at least one camera, e.g. ['observation.images.image']")
+
+    def _apply_preset(self) -> None:
+        if self.preset is None:
+            return
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown `preset` {self.preset!r}; choose one of {sorted(PRESETS)}")
+        defaults = {f.name: f for f in fields(self)}
+        for name, value in PRESETS[self.preset].items():
+            f = defaults[name]
+            default = f.default_factory() if callable(f.default_factory) else f.default
+            if getattr(self, name) == default:
+                setattr(self, name, value)
+
+    @property
+    def observation_delta_indices(self) -> list[int] | None:
+        # One list covers every observation key in LeRobot 0.6.1: images and state both get a T=2 axis.
+        return [0, self.future_offset] if self.transition_loss_weight > 0 else None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    @property
+    def image_size(self) -> int:
+        return VJEPA_PRESETS[self.vjepa_preset].img_size
+
+    def validate_features(self) -> None:
+        missing = [k for k in self.camera_keys if k not in self.input_features]
+        if missing:
+            available = sorted(self.image_features)
+            raise ValueError(
+                f"camera(s) {missing} from `camera_keys` are not in the dataset/policy features "
+                f"(cameras available: {available}). Set `--policy.camera_keys` to the cameras to use, "
+                "in a fixed order, or rename the dataset keys with `--rename_map`."
+            )
+        for key in self.camera_keys:
+            feature = self.input_features[key]
+            if feature.type is not FeatureType.VISUAL or feature.shape[0] != 3:
+                raise ValueError(f"`{key}` must be an RGB camera feature (3, H, W), got {feature}")
+        if OBS_STATE not in self.input_features:
+            raise ValueError(f"JEPA-WAM's action expert needs proprioception: add `{OBS_STATE}` to the dataset")
+        if ACTION not in self.output_features:
+            raise ValueError(f"JEPA-WAM needs an `{ACTION}` output feature")
+
+    @property
+    def state_dim(self) -> int:
+        return self.input_features[OBS_STATE].shape[0]
+
+    @property
+    def action_dim(self) -> int:
+        return self.output_features[ACTION].shape[0]
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+        )

@@ -1,0 +1,217 @@
+"""JEPA-WAM: a latent world action model in V-JEPA space (AAAI-27; paper in the project README).
+
+One batch, top to bottom (`JepaWamModel.forward`):
+
+    O_t ──V-JEPA image path──> Z_t ──P_vis──┐
+    instruction ──Qwen tokenizer────────────┼─> Qwen2.5 + LoRA ──> Q_t^wm ──G_phi──> Ŷ ──cos──> L_wm
+    64 action placeholders ─────────────────┘                  └─> C_t ──DiT flow expert──> L_act
+    (O_t, O_t+δ) ──V-JEPA video path──> Y_{t,t+δ} (stop-gradient target) ─────────────────┘
+
+    L = L_act + λ_wm L_wm.  At deployment only the upper path up to the DiT runs.
+"""
+
+import logging
+from collections import deque
+from pathlib import Path
+
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.device_utils import resolve_safetensors_device
+from safetensors.torch import load_model
+from torch import Tensor, nn
+
+from .action_expert import FlowMatchingActionExpert
+from .configuration_jepawam import JepaWamConfig
+from .predictor import SharedPredictor, load_qwen, save_qwen_files
+from .representation import encode_current, joint_target
+from .transition_head import TransitionHead, patch_cosine_distance
+from .vjepa import build_encoder, load_pretrained
+
+logger = logging.getLogger(__name__)
+
+QWEN_SUBDIR = "qwen"  # Qwen config + tokenizer saved beside model.safetensors
+
+
+class JepaWamModel(nn.Module):
+    def __init__(self, config: JepaWamConfig, from_checkpoint_dir: str | None = None):
+        """Backbones load their pretrained weights here unless the whole model is about to be restored
+        from a JEPA-WAM checkpoint (`from_checkpoint_dir`), which then needs no hub or V-JEPA file."""
+        super().__init__()
+        self.config = config
+        self.encoder = build_encoder(config.vjepa_preset)
+        if from_checkpoint_dir is None and config.vjepa_checkpoint:
+            load_pretrained(self.encoder, config.vjepa_checkpoint, config.vjepa_allow_pickle)
+        elif from_checkpoint_dir is None:
+            logger.warning("`vjepa_checkpoint` is unset: the frozen V-JEPA encoder keeps its random weights.")
+        self.encoder.requires_grad_(False)
+        self.encoder.eval()
+
+        if from_checkpoint_dir is None:
+            llm, tokenizer = load_qwen(config.qwen_model, weights=True)
+        else:
+            llm, tokenizer = load_qwen(from_checkpoint_dir, weights=False)
+        self.predictor = SharedPredictor(config, llm, tokenizer, visual_dim=self.encoder.embed_dim,
+                                         load_vlm=from_checkpoint_dir is None)
+        d_llm = self.predictor.hidden_size
+        self.transition_head = TransitionHead(d_llm, config.transition_hidden_dim, self.encoder.embed_dim)
+        self.action_expert = FlowMatchingActionExpert(config, condition_dim=d_llm)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.encoder.eval()  # frozen: never in training mode
+        return self
+
+    def condition(self, images: Tensor, tasks: list[str]) -> tuple[Tensor, Tensor]:
+        """Current views (B, V, 3, H, W) + instructions -> (Q_t^wm, C_t)."""
+        z_t = encode_current(self.encoder, images)
+        input_ids, prompt_mask = self.predictor.tokenize(tasks, images.device)
+        return self.predictor(z_t, input_ids, prompt_mask)
+
+    def forward(self, images: Tensor, future_images: Tensor | None, state: Tensor, tasks: list[str],
+                actions: Tensor, action_is_pad: Tensor | None) -> dict[str, Tensor]:
+        q_wm, c_t = self.condition(images, tasks)
+        losses = {"action_loss": self.action_expert.loss(c_t, state, actions, action_is_pad)}
+        if future_images is not None:
+            target = joint_target(self.encoder, images, future_images)
+            losses["transition_loss"] = patch_cosine_distance(self.transition_head(q_wm), target)
+        return losses
+
+    @torch.no_grad()
+    def sample_actions(self, images: Tensor, state: Tensor, tasks: list[str], noise: Tensor | None) -> Tensor:
+        _, c_t = self.condition(images, tasks)
+        return self.action_expert.sample(c_t, state, noise)
+
+
+class JepaWamPolicy(PreTrainedPolicy):
+    config_class = JepaWamConfig
+    name = "jepa_wam"
+    # Blocks to wrap one by one under FSDP (read by LeRobot > 0.6.1; harmless before).
+    _fsdp_wrap_modules = ["Block", "Qwen2DecoderLayer", "BasicTransformerBlock"]
+
+    def __init__(self, config: JepaWamConfig, dataset_stats=None, dataset_meta=None,
+                 from_checkpoint_dir: str | None = None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.model = JepaWamModel(config, from_checkpoint_dir)
+        self.reset()
+
+    def get_optim_params(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def reset(self) -> None:
+        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+
+    # --- batch plumbing -------------------------------------------------------------------------
+
+    def _images(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
+        """Stack `camera_keys` in order -> current (B, V, 3, H, W) and, with a time axis, future frames."""
+        current, future = [], []
+        for key in self.config.camera_keys:
+            if key not in batch:
+                cams = sorted(k for k in batch if k.startswith("observation.image"))
+                raise KeyError(f"camera `{key}` is missing from the batch (cameras present: {cams}); the policy "
+                               "was configured with `camera_keys` in this order — rename the input with "
+                               "`--rename_map` or retrain with other `camera_keys`.")
+            img = batch[key]
+            expected = tuple(self.config.input_features[key].shape)
+            if not torch.is_floating_point(img) or img.shape[-3:] != expected:
+                raise ValueError(f"`{key}` must be float images in [0, 1] shaped (..., {', '.join(map(str, expected))}) "
+                                 f"(channels first), got {img.dtype} {tuple(img.shape)}")
+            if img.ndim == 5:
+                current.append(img[:, 0])
+                future.append(img[:, -1])
+            else:
+                current.append(img)
+        return torch.stack(current, 1), (torch.stack(future, 1) if future else None)
+
+    def _state(self, batch: dict[str, Tensor]) -> Tensor:
+        state = batch[OBS_STATE]
+        state = state[:, 0] if state.ndim == 3 else state
+        if state.shape[-1] != self.config.state_dim:
+            raise ValueError(f"`{OBS_STATE}` has {state.shape[-1]} dims, the policy was built for "
+                             f"{self.config.state_dim}")
+        if not torch.isfinite(state).all():
+            raise ValueError(f"`{OBS_STATE}` contains NaN or inf; fix the robot/env reading or the dataset")
+        return state
+
+    @staticmethod
+    def _tasks(batch: dict, batch_size: int) -> list[str]:
+        tasks = batch.get("task")
+        if tasks is None:
+            raise KeyError("`task` (the language instruction) is missing from the batch")
+        return [tasks] * batch_size if isinstance(tasks, str) else list(tasks)
+
+    # --- training -------------------------------------------------------------------------------
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        images, future = self._images(batch)
+        if self.config.transition_loss_weight <= 0:
+            future = None
+        elif future is None:
+            raise ValueError(f"training with `transition_loss_weight` > 0 needs each camera as (B, 2, 3, H, W): "
+                             f"frames t and t+δ from `observation_delta_indices` = [0, {self.config.future_offset}]")
+        actions = batch[ACTION]
+        if actions.shape[-1] != self.config.action_dim:
+            raise ValueError(f"`{ACTION}` has {actions.shape[-1]} dims, the policy was built for {self.config.action_dim}")
+        losses = self.model(images, future, self._state(batch), self._tasks(batch, len(images)), actions,
+                            batch.get("action_is_pad"))
+        loss = losses["action_loss"] + self.config.transition_loss_weight * losses.get("transition_loss", 0.0)
+        losses = {name: value.detach() for name, value in losses.items()}
+        # Same keys on every step and rank (LeRobot reduces them across processes).
+        logs = {name: losses[name].item() if name in losses else 0.0 for name in ("action_loss", "transition_loss")}
+        return loss, logs
+
+    # --- deployment -----------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """(B, chunk_size, action_dim) from the current frames only: no target, no transition head."""
+        images, _ = self._images(batch)
+        return self.model.sample_actions(images, self._state(batch), self._tasks(batch, len(images)), noise)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        if not self._action_queue:
+            chunk = self.predict_action_chunk(batch, noise=noise)[:, : self.config.n_action_steps]
+            self._action_queue.extend(chunk.transpose(0, 1))  # queue of (B, action_dim) steps
+        return self._action_queue.popleft()
+
+    # --- checkpoints ----------------------------------------------------------------------------
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        super()._save_pretrained(save_directory, state_dict=state_dict)
+        save_qwen_files(self.model.predictor, Path(save_directory) / QWEN_SUBDIR)
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: str | Path, *, config: PreTrainedConfig | None = None,
+                        revision: str | None = None, cache_dir: str | Path | None = None,
+                        force_download: bool = False, token: str | bool | None = None,
+                        local_files_only: bool = False, **kwargs) -> "JepaWamPolicy":
+        hub = dict(revision=revision, cache_dir=cache_dir, force_download=force_download, token=token,
+                   local_files_only=local_files_only)
+        path = Path(pretrained_name_or_path)
+        if path.is_dir():
+            qwen_dir = path / QWEN_SUBDIR
+        else:
+            from huggingface_hub import snapshot_download
+
+            qwen_dir = Path(snapshot_download(str(pretrained_name_or_path), allow_patterns=[f"{QWEN_SUBDIR}/*"],
+                                              **hub)) / QWEN_SUBDIR
+        if not (qwen_dir / "config.json").is_file():
+            raise FileNotFoundError(f"{pretrained_name_or_path} has no `{QWEN_SUBDIR}/config.json`: not a "
+                                    "JEPA-WAM checkpoint saved by this package")
+        return super().from_pretrained(pretrained_name_or_path, config=config, from_checkpoint_dir=str(qwen_dir),
+                                       **hub, **kwargs)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        # A key mismatch would leave part of the policy randomly initialised: refuse it loudly.
+        missing, unexpected = load_model(model, model_file, strict=False,
+                                         device=resolve_safetensors_device(map_location))
+        if missing or unexpected:
+            raise RuntimeError(f"{model_file} does not match this JEPA-WAM configuration: missing keys "
+                               f"{missing[:10]}, unexpected keys {unexpected[:10]}")
+        return model

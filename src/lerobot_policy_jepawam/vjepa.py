@@ -1,0 +1,262 @@
+"""V-JEPA 2.1 encoder (Mur-Labadia et al., 2026), written to load the official `.pt` checkpoints.
+
+transformers only ships V-JEPA 2.0, whose RoPE pairs frequencies differently, has a single tubelet
+patch embedding and one final norm, so it cannot run 2.1 weights. This module reproduces the parts of
+`facebookresearch/vjepa2:app/vjepa_2_1` that inference needs, with the same state-dict names:
+
+- two tokenizers: `patch_embed_img` (one frame, + `img_mod_embed`) and `patch_embed` (2-frame tubelet,
+  + `video_mod_embed`); both give a 24x24 grid at 384 px, so an image and a 2-frame clip align patch for patch;
+- 3D RoPE on interleaved frequency pairs, with height/width positions rescaled to the 16x16 pretraining grid;
+- output = the last of the four hierarchical LayerNorms (`norms_block[-1]`) applied to the last block.
+"""
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+logger = logging.getLogger(__name__)
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+CHECKPOINT_ENCODER_KEYS = ("target_encoder", "ema_encoder", "encoder")
+OFFICIAL_CHECKPOINTS = {
+    "vit_large": "https://dl.fbaipublicfiles.com/vjepa2/vjepa2_1_vitl_dist_vitG_384.pt",
+    "vit_giant": "https://dl.fbaipublicfiles.com/vjepa2/vjepa2_1_vitg_384.pt",
+}
+
+
+@dataclass(frozen=True)
+class VJEPASpec:
+    embed_dim: int
+    depth: int
+    num_heads: int
+    mlp_hidden_dim: int
+    img_size: int = 384
+    patch_size: int = 16
+    tubelet_size: int = 2
+    # RoPE positions are rescaled to the grid the model was pretrained on (256 px / 16).
+    pretrained_grid: int = 16
+
+    @property
+    def grid(self) -> int:
+        return self.img_size // self.patch_size
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid * self.grid
+
+
+VJEPA_PRESETS = {
+    "vit_large": VJEPASpec(embed_dim=1024, depth=24, num_heads=16, mlp_hidden_dim=4096),
+    "vit_giant": VJEPASpec(embed_dim=1408, depth=40, num_heads=22, mlp_hidden_dim=6144),
+    # Same code path at a size that runs in milliseconds on a CPU (head_dim 16: 4+4+4 rotated dims).
+    "vit_tiny": VJEPASpec(embed_dim=64, depth=2, num_heads=4, mlp_hidden_dim=128, img_size=64),
+}
+
+
+def _rope_angles(positions: Tensor, dim: int) -> tuple[Tensor, Tensor]:
+    """cos/sin for one axis, each frequency repeated for its (2j, 2j+1) pair: shape (N, dim)."""
+    omega = 1.0 / 10000 ** (torch.arange(dim // 2, dtype=torch.float32, device=positions.device) / (dim / 2))
+    freq = positions[:, None].float() * omega[None]
+    return freq.cos().repeat_interleave(2, dim=-1), freq.sin().repeat_interleave(2, dim=-1)
+
+
+def _rotate_pairs(x: Tensor) -> Tensor:
+    x1, x2 = x.unflatten(-1, (-1, 2)).unbind(-1)
+    return torch.stack((-x2, x1), dim=-1).flatten(-2)
+
+
+class RoPE3D(nn.Module):
+    """Per-head rotary embedding over (frame, row, col); the last head_dim % 6 dims stay unrotated."""
+
+    def __init__(self, head_dim: int, pretrained_grid: int):
+        super().__init__()
+        self.axis_dim = 2 * ((head_dim // 3) // 2)
+        self.pretrained_grid = pretrained_grid
+
+    def angles(self, frames: int, rows: int, cols: int, device: torch.device) -> tuple[Tensor, Tensor]:
+        t, h, w = torch.meshgrid(
+            torch.arange(frames, device=device),
+            torch.arange(rows, device=device),
+            torch.arange(cols, device=device),
+            indexing="ij",
+        )
+        h = h.flatten() * ((self.pretrained_grid - 1) / max(rows - 1, 1))
+        w = w.flatten() * ((self.pretrained_grid - 1) / max(cols - 1, 1))
+        per_axis = [_rope_angles(p, self.axis_dim) for p in (t.flatten(), h, w)]
+        return torch.cat([c for c, _ in per_axis], -1), torch.cat([s for _, s in per_axis], -1)
+
+    @staticmethod
+    def rotate(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+        n = cos.shape[-1]
+        rotated = x[..., :n].float() * cos + _rotate_pairs(x[..., :n].float()) * sin
+        return torch.cat([rotated.to(x.dtype), x[..., n:]], dim=-1)
+
+
+class Attention(nn.Module):
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+        b, n, d = x.shape
+        q, k, v = self.qkv(x).unflatten(-1, (3, self.num_heads, -1)).permute(2, 0, 3, 1, 4)
+        q, k = RoPE3D.rotate(q, cos, sin), RoPE3D.rotate(k, cos, sin)
+        x = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(x.transpose(1, 2).reshape(b, n, d))
+
+
+class MLP(nn.Module):
+    def __init__(self, dim: int, hidden_dim: int):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden_dim)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden_dim, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class Block(nn.Module):
+    def __init__(self, dim: int, num_heads: int, mlp_hidden_dim: int):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.attn = Attention(dim, num_heads)
+        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
+        self.mlp = MLP(dim, mlp_hidden_dim)
+
+    def forward(self, x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+        x = x + self.attn(self.norm1(x), cos, sin)
+        return x + self.mlp(self.norm2(x))
+
+
+class PatchEmbed3D(nn.Module):
+    def __init__(self, dim: int, patch_size: int, tubelet_size: int):
+        super().__init__()
+        self.proj = nn.Conv3d(3, dim, kernel_size=(tubelet_size, patch_size, patch_size),
+                              stride=(tubelet_size, patch_size, patch_size))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+class VJEPAEncoder(nn.Module):
+    """Frozen-by-convention V-JEPA 2.1 ViT. Input pixels are ImageNet-normalised, 5-D (B, 3, T, H, W):
+    T == 1 takes the image path, T == 2 the video (tubelet) path. Output (B, N, D), raster order."""
+
+    def __init__(self, spec: VJEPASpec):
+        super().__init__()
+        self.spec = spec
+        d = spec.embed_dim
+        self.patch_embed = PatchEmbed3D(d, spec.patch_size, spec.tubelet_size)
+        self.patch_embed_img = PatchEmbed3D(d, spec.patch_size, 1)
+        self.img_mod_embed = nn.Parameter(torch.zeros(1, 1, d))
+        self.video_mod_embed = nn.Parameter(torch.zeros(1, 1, d))
+        self.blocks = nn.ModuleList(Block(d, spec.num_heads, spec.mlp_hidden_dim) for _ in range(spec.depth))
+        # The official model keeps one norm per hierarchical output; inference uses only the last one.
+        self.norms_block = nn.ModuleList(nn.LayerNorm(d, eps=1e-6) for _ in range(4))
+        self.rope = RoPE3D(d // spec.num_heads, spec.pretrained_grid)
+        self.apply(_init_weights)
+
+    @property
+    def embed_dim(self) -> int:
+        return self.spec.embed_dim
+
+    def forward(self, pixels: Tensor) -> Tensor:
+        if pixels.ndim != 5 or pixels.shape[1] != 3:
+            raise ValueError(f"V-JEPA expects (B, 3, T, H, W) pixels, got {tuple(pixels.shape)}")
+        _, _, frames, height, width = pixels.shape
+        if frames == 1:
+            x = self.patch_embed_img(pixels) + self.img_mod_embed
+            temporal = 1
+        elif frames % self.spec.tubelet_size == 0:
+            x = self.patch_embed(pixels) + self.video_mod_embed
+            temporal = frames // self.spec.tubelet_size
+        else:
+            raise ValueError(f"V-JEPA takes 1 frame or a multiple of {self.spec.tubelet_size}, got {frames}")
+        p = self.spec.patch_size
+        cos, sin = self.rope.angles(temporal, height // p, width // p, pixels.device)
+        for block in self.blocks:
+            x = block(x, cos, sin)
+        return self.norms_block[-1](x)
+
+
+def _init_weights(module: nn.Module) -> None:
+    if isinstance(module, nn.Linear):
+        nn.init.trunc_normal_(module.weight, std=0.02)
+        nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.LayerNorm):
+        nn.init.ones_(module.weight)
+        nn.init.zeros_(module.bias)
+
+
+def preprocess(images: Tensor, size: int) -> Tensor:
+    """(..., 3, H, W) floats in [0, 1] -> bicubic resize to size x size and ImageNet normalisation,
+    as the paper (and the authors' `Resize((384, 384), BICUBIC)`, no crop). Bicubic overshoot is
+    clamped back to [0, 1], as PIL does when it resizes uint8 images."""
+    lead = images.shape[:-3]
+    x = images.reshape(-1, *images.shape[-3:]).float()
+    if x.shape[-2:] != (size, size):
+        x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True)
+        x = x.clamp(0.0, 1.0)
+    mean = x.new_tensor(IMAGENET_MEAN)[:, None, None]
+    std = x.new_tensor(IMAGENET_STD)[:, None, None]
+    return ((x - mean) / std).reshape(*lead, 3, size, size)
+
+
+def clean_checkpoint(checkpoint: dict) -> tuple[dict[str, Tensor], str]:
+    """Pick the encoder from an official checkpoint and strip DDP/wrapper prefixes."""
+    for key in CHECKPOINT_ENCODER_KEYS:
+        if key in checkpoint:
+            state = {k.replace("module.", "").replace("backbone.", ""): v for k, v in checkpoint[key].items()}
+            return state, key
+    raise KeyError(
+        f"no encoder in the V-JEPA checkpoint: expected one of {CHECKPOINT_ENCODER_KEYS}, "
+        f"found top-level keys {sorted(checkpoint)}"
+    )
+
+
+def load_checkpoint_file(path: str, allow_pickle: bool = False) -> dict:
+    """Load a `.pt` file or URL. Official checkpoints hold only tensors and plain containers, so
+    `weights_only=True` reads them; full unpickling runs arbitrary code and needs an explicit opt-in."""
+    try:
+        if path.startswith(("http://", "https://")):
+            return torch.hub.load_state_dict_from_url(path, map_location="cpu", weights_only=not allow_pickle)
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"V-JEPA checkpoint not found: {path}")
+        return torch.load(path, map_location="cpu", weights_only=not allow_pickle, mmap=True)
+    except (RuntimeError, EOFError) as err:
+        raise RuntimeError(f"could not read the V-JEPA checkpoint {path!r} (truncated or corrupted?): {err}"
+                           " — re-download it; if it is a trusted file that needs full unpickling, set "
+                           "`vjepa_allow_pickle=true`.") from err
+
+
+def load_pretrained(encoder: VJEPAEncoder, path: str, allow_pickle: bool = False) -> None:
+    state, key = clean_checkpoint(load_checkpoint_file(path, allow_pickle))
+    expected = encoder.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    mismatched = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
+    if missing or unexpected or mismatched:
+        raise ValueError(
+            f"V-JEPA checkpoint {path!r} ['{key}'] does not fit the configured encoder "
+            f"(embed_dim={encoder.spec.embed_dim}, depth={encoder.spec.depth}): "
+            f"missing {missing[:8]}{'...' if len(missing) > 8 else ''}, "
+            f"unexpected {unexpected[:8]}{'...' if len(unexpected) > 8 else ''}, "
+            f"shape mismatch {[(k, tuple(state[k].shape), tuple(expected[k].shape)) for k in mismatched[:4]]}. "
+            "Set `vjepa_preset` to the checkpoint's architecture."
+        )
+    encoder.load_state_dict(state, strict=True)
+    logger.info("Loaded V-JEPA 2.1 weights from %s ['%s']", path, key)
+
+
+def build_encoder(preset: str) -> VJEPAEncoder:
+    if preset not in VJEPA_PRESETS:
+        raise ValueError(f"unknown `vjepa_preset` {preset!r}; choose one of {sorted(VJEPA_PRESETS)}")
+    return VJEPAEncoder(VJEPA_PRESETS[preset])

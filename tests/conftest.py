@@ -1,0 +1,78 @@
+"""Tiny JEPA-WAM on the real code path: a tiny Qwen2 directory and a tiny V-JEPA `.pt`, written in the
+official formats by `lerobot_policy_jepawam.tiny`, loaded by the same code that loads the real ones."""
+
+import os
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
+from lerobot_policy_jepawam.tiny import write_tiny_qwen, write_tiny_vjepa
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+torch.set_num_threads(2)
+
+CAMERAS = ["observation.images.front", "observation.images.wrist"]
+TASKS = ["pick up the red block", "push the block to the green target and then stop"]
+STATE_DIM, ACTION_DIM, IMAGE_SIZE = 6, 4, 48
+
+
+@pytest.fixture(scope="session")
+def backbones(tmp_path_factory) -> SimpleNamespace:
+    root = tmp_path_factory.mktemp("backbones")
+    return SimpleNamespace(qwen=write_tiny_qwen(root / "qwen", corpus=TASKS),
+                           vjepa=write_tiny_vjepa(root / "vjepa2_1_tiny.pt"))
+
+
+def tiny_overrides(backbones) -> dict:
+    """CLI-style settings of the tiny model, shared by the in-process and the CLI tests."""
+    return dict(
+        vjepa_preset="vit_tiny", vjepa_checkpoint=str(backbones.vjepa), qwen_model=str(backbones.qwen),
+        lora_rank=4, lora_alpha=8, action_placeholder_token_id=100, transition_hidden_dim=32,
+        action_expert_layers=2, action_expert_heads=2, action_expert_head_dim=16, action_expert_hidden_size=32,
+        num_future_tokens=4, chunk_size=4, n_action_steps=2, future_offset=3, dtype="float32",
+    )
+
+
+@pytest.fixture
+def make_config(backbones):
+    def make(**overrides) -> JepaWamConfig:
+        kwargs = tiny_overrides(backbones) | dict(
+            camera_keys=list(CAMERAS), device="cpu", push_to_hub=False,
+            input_features={
+                **{cam: PolicyFeature(FeatureType.VISUAL, (3, IMAGE_SIZE, IMAGE_SIZE)) for cam in CAMERAS},
+                OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+            },
+            output_features={ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+        )
+        return JepaWamConfig(**(kwargs | overrides))
+
+    return make
+
+
+def make_batch(batch_size: int = 2, chunk: int = 4, seed: int = 0, with_future: bool = True) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    frames = 2 if with_future else 1
+    batch = {cam: torch.rand(batch_size, frames, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g) for cam in CAMERAS}
+    batch[OBS_STATE] = torch.randn(batch_size, frames, STATE_DIM, generator=g)
+    if not with_future:
+        batch = {k: v[:, 0] for k, v in batch.items()}
+    batch[ACTION] = torch.randn(batch_size, chunk, ACTION_DIM, generator=g)
+    batch["action_is_pad"] = torch.zeros(batch_size, chunk, dtype=torch.bool)
+    batch["task"] = [TASKS[i % len(TASKS)] for i in range(batch_size)]
+    return batch
+
+
+def observation(batch: dict) -> dict:
+    """The current-frame part of a training batch, as the env loop delivers it."""
+    obs = {k: (v[:, 0] if v.ndim in (3, 5) else v) for k, v in batch.items() if k.startswith("observation")}
+    return obs | {"task": batch["task"]}
+
+
+@pytest.fixture
+def tmp_dir(tmp_path) -> Path:
+    return tmp_path
