@@ -11,6 +11,7 @@ patch embedding and one final norm, so it cannot run 2.1 weights. This module re
 """
 
 import logging
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -231,10 +232,13 @@ def load_checkpoint_file(path: str, allow_pickle: bool = False) -> dict:
         if not Path(path).is_file():
             raise FileNotFoundError(f"V-JEPA checkpoint not found: {path}")
         return torch.load(path, map_location="cpu", weights_only=not allow_pickle, mmap=True)
+    except pickle.UnpicklingError as err:
+        raise RuntimeError(f"the V-JEPA checkpoint {path!r} holds more than tensors and needs full unpickling, "
+                           "which can run arbitrary code: set `vjepa_allow_pickle=true` only if you trust "
+                           "the file.") from err
     except (RuntimeError, EOFError) as err:
-        raise RuntimeError(f"could not read the V-JEPA checkpoint {path!r} (truncated or corrupted?): {err}"
-                           " — re-download it; if it is a trusted file that needs full unpickling, set "
-                           "`vjepa_allow_pickle=true`.") from err
+        raise RuntimeError(f"could not read the V-JEPA checkpoint {path!r} (truncated or corrupted?): {err}. "
+                           "Download it again.") from err
 
 
 def load_pretrained(encoder: VJEPAEncoder, path: str, allow_pickle: bool = False) -> None:

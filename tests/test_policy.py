@@ -1,0 +1,205 @@
+import copy
+
+import pytest
+import torch
+from conftest import CAMERAS, make_batch, observation
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy
+from lerobot_policy_jepawam.predictor import build_prompt
+from lerobot_policy_jepawam.representation import joint_target
+from lerobot_policy_jepawam.transition_head import patch_cosine_distance
+
+
+def _policy(make_config, seed=0, **overrides) -> JepaWamPolicy:
+    torch.manual_seed(seed)
+    return JepaWamPolicy(make_config(**overrides))
+
+
+def _losses(policy, batch, seed=1):
+    torch.manual_seed(seed)
+    return policy(batch)[1]
+
+
+def test_forward_does_not_mutate_the_batch_and_logs_both_losses(make_config):
+    policy = _policy(make_config)
+    batch = make_batch()
+    before = copy.deepcopy(batch)
+    loss, logs = policy(batch)
+    assert set(logs) == {"action_loss", "transition_loss"} and all(isinstance(v, float) for v in logs.values())
+    assert loss.item() == pytest.approx(logs["action_loss"] + 0.5 * logs["transition_loss"], rel=1e-5)
+    assert batch.keys() == before.keys()
+    for key, value in before.items():
+        assert torch.equal(batch[key], value) if torch.is_tensor(value) else batch[key] == value
+
+
+def test_future_frame_changes_transition_loss_only(make_config):
+    """No future information reaches the action pathway: Z_t is encoded from O_t in its own pass."""
+    policy = _policy(make_config).eval()
+    batch = make_batch()
+    other = {k: v.clone() if torch.is_tensor(v) else v for k, v in batch.items()}
+    for cam in CAMERAS:
+        other[cam][:, 1] = torch.rand_like(other[cam][:, 1])
+    a, b = _losses(policy, batch), _losses(policy, other)
+    assert a["action_loss"] == b["action_loss"]
+    assert a["transition_loss"] != b["transition_loss"]
+    noise = torch.randn(2, 4, 4)
+    obs, obs_other = observation(batch), observation(other)
+    assert torch.equal(policy.predict_action_chunk(obs, noise=noise),
+                       policy.predict_action_chunk(obs_other, noise=noise))
+
+
+def test_transition_gradient_reaches_predictor_not_encoder(make_config):
+    policy = _policy(make_config)
+    policy.train()
+    model = policy.model
+    batch = make_batch()
+    images, future = policy._images(batch)
+    q_wm, _ = model.condition(images, batch["task"])
+    patch_cosine_distance(model.transition_head(q_wm), joint_target(model.encoder, images, future)).backward()
+    lora = [p for n, p in model.predictor.llm.named_parameters() if "lora_B" in n]
+    assert lora and all(p.grad is not None and p.grad.abs().sum() > 0 for p in lora)
+    assert model.predictor.projector[0].weight.grad.abs().sum() > 0
+    assert all(p.grad is None and not p.requires_grad for p in model.encoder.parameters())
+    assert all(p.grad is None for p in model.action_expert.parameters())
+
+
+def test_transition_loss_is_zero_for_a_perfect_prediction():
+    target = torch.randn(2, 32, 64)
+    assert patch_cosine_distance(3.0 * target, target).item() == pytest.approx(0.0, abs=1e-6)
+    assert patch_cosine_distance(-target, target).item() == pytest.approx(2.0, abs=1e-6)
+
+
+def test_placeholder_readout_is_independent_of_padding(make_config):
+    """A short instruction padded to a long one's length yields the states it yields alone."""
+    policy = _policy(make_config).eval()
+    predictor = policy.model.predictor
+    short, long_ = "pick up the red block", "push the block to the green target, then pick it up and place it"
+    visual = torch.randn(2, 32, 64)
+    ids, mask = predictor.tokenize([short, long_], torch.device("cpu"))
+    assert mask[0].sum() < mask[1].sum()  # the short prompt really is right-padded
+    q_batch, c_batch = predictor(visual, ids, mask)
+    ids1, mask1 = predictor.tokenize([short], torch.device("cpu"))
+    q_alone, c_alone = predictor(visual[:1], ids1, mask1)
+    torch.testing.assert_close(c_batch[:1], c_alone, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(q_batch[:1], q_alone, atol=1e-5, rtol=1e-5)
+    assert c_batch.shape == (2, 64, 64) and q_batch.shape == (2, 32, 64)
+
+
+def test_sequence_layout_places_visual_tokens_after_the_first_prompt_token(make_config):
+    predictor = _policy(make_config).model.predictor
+    ids, _ = predictor.tokenize(["stack the cups"], torch.device("cpu"))
+    assert predictor.tokenizer.decode(ids[0]) == build_prompt("stack the cups")
+    assert predictor.tokenizer.convert_ids_to_tokens(int(ids[0, 0])) == "<|im_start|>"
+
+
+@pytest.mark.parametrize("prediction", ["velocity", "x"])
+def test_both_flow_objectives_train(make_config, prediction):
+    policy = _policy(make_config, action_prediction=prediction, action_expert_dropout=0.0, state_dropout=0.0,
+                     lora_dropout=0.0)
+    policy.train()
+    optim = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
+    batch = make_batch(batch_size=2)
+
+    def action_loss():
+        torch.manual_seed(123)  # same noise and flow times every time
+        return policy(batch)[1]["action_loss"]
+
+    first = action_loss()
+    for _ in range(25):
+        torch.manual_seed(123)
+        loss, _ = policy(batch)
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    assert action_loss() < 0.5 * first
+    policy.eval()
+    assert policy.predict_action_chunk(observation(batch)).shape == (2, 4, 4)
+
+
+def test_padded_action_steps_do_not_count(make_config, monkeypatch):
+    policy = _policy(make_config, action_prediction="x").eval()  # x-prediction: the target is the chunk itself
+    expert = policy.model.action_expert
+    monkeypatch.setattr(expert, "_output", lambda noisy, *a: torch.zeros_like(noisy))
+    batch = make_batch()
+    batch["action_is_pad"][:, 2:] = True
+    expected = batch[ACTION][:, :2].pow(2).mean().item()
+    assert _losses(policy, batch)["action_loss"] == pytest.approx(expected, rel=1e-5)
+
+
+def test_deployment_runs_neither_target_nor_transition_head(make_config, monkeypatch):
+    import lerobot_policy_jepawam.modeling_jepawam as modeling
+
+    policy = _policy(make_config).eval()
+    monkeypatch.setattr(modeling, "joint_target", lambda *a, **k: pytest.fail("target encoded at deployment"))
+    policy.model.transition_head.register_forward_pre_hook(lambda *a: pytest.fail("transition head ran"))
+    obs = observation(make_batch())
+    before = copy.deepcopy(obs)
+    actions = [policy.select_action(obs) for _ in range(3)]
+    assert all(a.shape == (2, 4) for a in actions)
+    for key, value in before.items():
+        assert torch.equal(obs[key], value) if torch.is_tensor(value) else obs[key] == value
+
+
+def test_action_queue_serves_n_action_steps_then_replans(make_config):
+    policy = _policy(make_config).eval()
+    obs = observation(make_batch())
+    noise = torch.randn(2, 4, 4)
+    chunk = policy.predict_action_chunk(obs, noise=noise)
+    policy.reset()
+    first = policy.select_action(obs, noise=noise)
+    second = policy.select_action(obs, noise=noise)
+    torch.testing.assert_close(torch.stack([first, second], 1), chunk[:, :2])
+    assert len(policy._action_queue) == 0
+
+
+def test_save_load_gives_identical_weights_and_actions(make_config, tmp_path):
+    policy = _policy(make_config).eval()
+    policy.save_pretrained(tmp_path / "ckpt")
+    # The checkpoint alone must suffice: no Qwen dir, no V-JEPA file.
+    policy.config.qwen_model = str(tmp_path / "gone")
+    policy.config.vjepa_checkpoint = str(tmp_path / "gone.pt")
+    loaded = JepaWamPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.state_dict().keys() == policy.state_dict().keys()
+    for key, value in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    obs = observation(make_batch())
+    noise = torch.randn(2, 4, 4)
+    assert torch.equal(loaded.predict_action_chunk(obs, noise=noise), policy.predict_action_chunk(obs, noise=noise))
+
+
+def test_training_freezes_what_the_paper_freezes(make_config):
+    policy = _policy(make_config)
+    trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
+    assert not any(n.startswith("model.encoder.") for n in trainable)
+    base_llm = [n for n in trainable if n.startswith("model.predictor.llm.") and "lora_" not in n]
+    assert base_llm == []  # LoRA only
+    assert any(n.startswith("model.predictor.projector.") for n in trainable)  # no VL init: projector trains
+    full = _policy(make_config, use_lora=False)
+    assert all(p.requires_grad for n, p in full.named_parameters() if n.startswith("model.predictor.llm."))
+
+
+def test_bad_inputs_name_the_key(make_config):
+    policy = _policy(make_config).eval()
+    obs = observation(make_batch())
+    with pytest.raises(KeyError, match="observation.images.wrist"):
+        policy.select_action({k: v for k, v in obs.items() if k != "observation.images.wrist"})
+    with pytest.raises(ValueError, match="observation.images.front"):
+        policy.select_action(obs | {"observation.images.front": obs["observation.images.front"][..., :40]})
+    with pytest.raises(ValueError, match="observation.images.front"):
+        policy.select_action(obs | {"observation.images.front": (obs["observation.images.front"] * 255).byte()})
+    with pytest.raises(ValueError, match=OBS_STATE):
+        policy.select_action(obs | {OBS_STATE: obs[OBS_STATE][:, :3]})
+    bad_state = obs[OBS_STATE].clone()
+    bad_state[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        policy.select_action(obs | {OBS_STATE: bad_state})
+    with pytest.raises(ValueError, match="task"):
+        policy.select_action(obs | {"task": ["", "go"]})
+    with pytest.raises(ValueError, match="max_prompt_tokens"):
+        policy.select_action(obs | {"task": ["word " * 200, "go"]})
+
+
+def test_config_checks_cameras_against_features(make_config):
+    with pytest.raises(ValueError, match=r"observation.images.top.*--policy.camera_keys"):
+        JepaWamPolicy(make_config(camera_keys=["observation.images.front", "observation.images.top"]))
