@@ -1,0 +1,104 @@
+"""LeRobot's own CLIs, end to end, on a LeRobotDataset written here: plugin discovery after
+`pip install`, `lerobot-train`, `--resume=true`, and `lerobot-eval --policy.path` on a checkpoint
+directory that is all the eval machine has."""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import CAMERAS, STATE_DIM, TASKS, tiny_overrides
+
+from lerobot_policy_jepawam.tiny import write_tiny_qwen, write_tiny_vjepa
+
+BIN = Path(sys.executable).parent
+SUPPORT = Path(__file__).parent / "support"
+
+
+def _run(cmd: list[str], cwd: Path) -> str:
+    env = os.environ | {"PYTHONPATH": str(SUPPORT), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled",
+                        "OMP_NUM_THREADS": "2"}
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, f"{' '.join(cmd)}\n--- stdout\n{proc.stdout[-4000:]}\n--- stderr\n{proc.stderr[-6000:]}"
+    return proc.stdout + proc.stderr
+
+
+def test_plugin_is_discovered_by_lerobot_without_flags(tmp_path):
+    code = (
+        "import importlib.metadata as md\n"
+        "assert 'lerobot_policy_jepawam' in {d.metadata['Name'] for d in md.distributions()}\n"
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "register_third_party_plugins()\n"
+        "from lerobot.configs.policies import PreTrainedConfig\n"
+        "from lerobot.policies.factory import get_policy_class, make_pre_post_processors\n"
+        "assert 'jepa_wam' in PreTrainedConfig.get_known_choices()\n"
+        "assert get_policy_class('jepa_wam').__name__ == 'JepaWamPolicy'\n"
+    )
+    _run([sys.executable, "-c", code], tmp_path)
+
+
+def write_dataset(root: Path, episodes: int = 2, length: int = 12):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {cam: {"dtype": "image", "shape": (48, 48, 3), "names": ["height", "width", "channels"]}
+                for cam in CAMERAS}
+    features["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (4,), "names": None}
+    ds = LeRobotDataset.create("local/jepawam_toy", fps=10, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(0)
+    for ep in range(episodes):
+        for _ in range(length):
+            frame = {cam: rng.integers(0, 255, (48, 48, 3), dtype=np.uint8) for cam in CAMERAS}
+            frame["observation.state"] = rng.standard_normal(STATE_DIM).astype(np.float32)
+            frame["action"] = rng.uniform(-1, 1, 4).astype(np.float32)
+            ds.add_frame(frame | {"task": TASKS[ep % 2]})
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def _policy_flags(backbones) -> list[str]:
+    flags = [f"--policy.{k}={v}" for k, v in tiny_overrides(backbones).items()]
+    return flags + [f"--policy.camera_keys={json.dumps(CAMERAS)}", "--policy.device=cpu", "--policy.push_to_hub=false"]
+
+
+@pytest.mark.slow
+def test_train_resume_and_eval_from_a_self_contained_checkpoint(tmp_path):
+    backbones = type("B", (), {})()
+    backbones.qwen = write_tiny_qwen(tmp_path / "backbones" / "qwen", corpus=TASKS)
+    backbones.vjepa = write_tiny_vjepa(tmp_path / "backbones" / "vjepa.pt")
+    data = write_dataset(tmp_path / "data")
+    out = tmp_path / "train"
+    common = ["--dataset.repo_id=local/jepawam_toy", f"--dataset.root={data}", "--batch_size=2",
+              "--num_workers=0", "--log_freq=1", "--save_freq=2", "--wandb.enable=false", "--seed=1"]
+    log = _run([str(BIN / "lerobot-train"), "--policy.type=jepa_wam", *_policy_flags(backbones), *common,
+                "--steps=4", f"--output_dir={out}"], tmp_path)
+    # Both losses are logged, and the transition loss is live (future frames arrived through delta indices).
+    transition = [float(x) for x in re.findall(r"transition_loss:([0-9.]+)", log)]
+    assert "action_loss:" in log and transition and min(transition) > 0
+    ckpt = out / "checkpoints" / "000004" / "pretrained_model"
+    assert (ckpt / "model.safetensors").is_file() and (ckpt / "qwen" / "tokenizer.json").is_file()
+
+    _run([str(BIN / "lerobot-train"), "--resume=true",
+          f"--config_path={out / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}",
+          "--steps=6"], tmp_path)
+    assert (out / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors").is_file()
+    step = json.loads((out / "checkpoints" / "000006" / "training_state" / "training_step.json").read_text())
+    assert step["step"] == 6
+
+    # The eval machine has only the checkpoint directory: no Qwen dir, no V-JEPA file, no dataset.
+    deployed = tmp_path / "deployed"
+    shutil.copytree(out / "checkpoints" / "000006" / "pretrained_model", deployed)
+    shutil.rmtree(tmp_path / "backbones")
+    shutil.rmtree(data)
+    eval_dir = tmp_path / "eval"
+    _run([str(BIN / "lerobot-eval"), f"--policy.path={deployed}", "--policy.device=cpu",
+          "--env.type=jepawam_toy", "--env.discover_packages_path=jepawam_toy_env",
+          "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={eval_dir}"], tmp_path)
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2
