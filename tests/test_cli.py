@@ -102,3 +102,22 @@ def test_train_resume_and_eval_from_a_self_contained_checkpoint(tmp_path):
           "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={eval_dir}"], tmp_path)
     info = json.loads((eval_dir / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2
+
+
+def test_dataset_delivers_t_and_t_plus_delta_clamped_at_episode_end(tmp_path, make_config):
+    """The target's future frame comes from LeRobot's delta timestamps; past the end it is the last frame."""
+    import torch
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    root = write_dataset(tmp_path / "data", episodes=1, length=12)
+    meta = LeRobotDatasetMetadata("local/jepawam_toy", root=root)
+    config = make_config()  # δ = 3
+    ds = LeRobotDataset("local/jepawam_toy", root=root, delta_timestamps=resolve_delta_timestamps(config, meta))
+    plain = LeRobotDataset("local/jepawam_toy", root=root)
+    cam = CAMERAS[0]
+    for t, future in [(2, 5), (10, 11)]:
+        item = ds[t]
+        assert item[cam].shape == (2, 3, 48, 48)
+        assert torch.equal(item[cam][0], plain[t][cam]) and torch.equal(item[cam][1], plain[future][cam])
+        assert item[f"{cam}_is_pad"].tolist() == [False, t + 3 > 11]

@@ -45,8 +45,10 @@ def test_future_frame_changes_transition_loss_only(make_config):
     assert a["transition_loss"] != b["transition_loss"]
     noise = torch.randn(2, 4, 4)
     obs, obs_other = observation(batch), observation(other)
-    assert torch.equal(policy.predict_action_chunk(obs, noise=noise),
-                       policy.predict_action_chunk(obs_other, noise=noise))
+    policy.reset()
+    action = policy.select_action(obs, noise=noise)
+    policy.reset()
+    assert torch.equal(action, policy.select_action(obs_other, noise=noise))
 
 
 def test_transition_gradient_reaches_predictor_not_encoder(make_config):
