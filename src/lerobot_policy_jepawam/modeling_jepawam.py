@@ -84,11 +84,23 @@ class JepaWamModel(nn.Module):
         return self.action_expert.sample(c_t, state, noise)
 
 
+def _warn_if_offset_exceeds_episodes(config: JepaWamConfig, dataset_meta) -> None:
+    episodes = getattr(dataset_meta, "episodes", None)
+    if config.transition_loss_weight <= 0 or episodes is None or len(episodes) == 0:
+        return
+    longest = max(episodes["length"])
+    if config.future_offset >= longest:
+        logger.warning(
+            "`future_offset` δ=%d is not shorter than any episode (longest: %d frames): LeRobot clamps t+δ to "
+            "each episode's last frame, so every target pairs O_t with the final frame. Lower "
+            "`--policy.future_offset` if that is not intended.", config.future_offset, longest)
+
+
 class JepaWamPolicy(PreTrainedPolicy):
     config_class = JepaWamConfig
     name = "jepa_wam"
     # Blocks to wrap one by one under FSDP (read by LeRobot > 0.6.1; harmless before).
-    _fsdp_wrap_modules = ["Block", "Qwen2DecoderLayer", "BasicTransformerBlock"]
+    _fsdp_wrap_modules = ["VJEPABlock", "Qwen2DecoderLayer", "BasicTransformerBlock"]
 
     def __init__(self, config: JepaWamConfig, dataset_stats=None, dataset_meta=None,
                  from_checkpoint_dir: str | None = None, **kwargs):
@@ -96,6 +108,8 @@ class JepaWamPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         self.model = JepaWamModel(config, from_checkpoint_dir)
+        if dataset_meta is not None:
+            _warn_if_offset_exceeds_episodes(config, dataset_meta)
         self.reset()
 
     def get_optim_params(self) -> list[nn.Parameter]:
@@ -209,8 +223,16 @@ class JepaWamPolicy(PreTrainedPolicy):
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         # A key mismatch would leave part of the policy randomly initialised: refuse it loudly.
-        missing, unexpected = load_model(model, model_file, strict=False,
-                                         device=resolve_safetensors_device(map_location))
+        try:
+            missing, unexpected = load_model(model, model_file, strict=False,
+                                             device=resolve_safetensors_device(map_location))
+        except RuntimeError as err:
+            if "size mismatch" not in str(err):
+                raise
+            raise RuntimeError(
+                f"{model_file} was trained with other feature sizes than this configuration "
+                f"(`{OBS_STATE}` {model.config.state_dim}-D, `{ACTION}` {model.config.action_dim}-D here): "
+                f"make the env or dataset deliver the checkpoint's state/action dims. Details: {err}") from err
         if missing or unexpected:
             raise RuntimeError(f"{model_file} does not match this JEPA-WAM configuration: missing keys "
                                f"{missing[:10]}, unexpected keys {unexpected[:10]}")

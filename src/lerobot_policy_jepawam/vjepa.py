@@ -124,7 +124,7 @@ class MLP(nn.Module):
         return self.fc2(self.act(self.fc1(x)))
 
 
-class Block(nn.Module):
+class VJEPABlock(nn.Module):
     def __init__(self, dim: int, num_heads: int, mlp_hidden_dim: int):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=1e-6)
@@ -159,7 +159,7 @@ class VJEPAEncoder(nn.Module):
         self.patch_embed_img = PatchEmbed3D(d, spec.patch_size, 1)
         self.img_mod_embed = nn.Parameter(torch.zeros(1, 1, d))
         self.video_mod_embed = nn.Parameter(torch.zeros(1, 1, d))
-        self.blocks = nn.ModuleList(Block(d, spec.num_heads, spec.mlp_hidden_dim) for _ in range(spec.depth))
+        self.blocks = nn.ModuleList(VJEPABlock(d, spec.num_heads, spec.mlp_hidden_dim) for _ in range(spec.depth))
         # The official model keeps one norm per hierarchical output; inference uses only the last one.
         self.norms_block = nn.ModuleList(nn.LayerNorm(d, eps=1e-6) for _ in range(4))
         self.rope = RoPE3D(d // spec.num_heads, spec.pretrained_grid)
