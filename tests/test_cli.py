@@ -6,12 +6,15 @@ import json
 import os
 import re
 import shutil
+import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from conftest import CAMERAS, STATE_DIM, TASKS, tiny_overrides
 
 from lerobot_policy_jepawam.tiny import write_tiny_qwen, write_tiny_vjepa
@@ -20,12 +23,26 @@ BIN = Path(sys.executable).parent
 SUPPORT = Path(__file__).parent / "support"
 
 
-def _run(cmd: list[str], cwd: Path) -> str:
+def _run(cmd: list[str], cwd: Path, timeout: int = 600) -> str:
     env = os.environ | {"PYTHONPATH": str(SUPPORT), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled",
                         "OMP_NUM_THREADS": "2"}
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, f"{' '.join(cmd)}\n--- stdout\n{proc.stdout[-4000:]}\n--- stderr\n{proc.stderr[-6000:]}"
-    return proc.stdout + proc.stderr
+    # A new session, so that a timeout takes down every process the command started (torchrun's ranks too).
+    proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        pytest.fail(f"timed out after {timeout}s: {' '.join(cmd)}\n{stdout[-3000:]}\n{stderr[-5000:]}")
+    assert proc.returncode == 0, f"{' '.join(cmd)}\n--- stdout\n{stdout[-4000:]}\n--- stderr\n{stderr[-6000:]}"
+    return stdout + stderr
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def test_plugin_is_discovered_by_lerobot_without_flags(tmp_path):
@@ -121,3 +138,62 @@ def test_dataset_delivers_t_and_t_plus_delta_clamped_at_episode_end(tmp_path, ma
         assert item[cam].shape == (2, 3, 48, 48)
         assert torch.equal(item[cam][0], plain[t][cam]) and torch.equal(item[cam][1], plain[future][cam])
         assert item[f"{cam}_is_pad"].tolist() == [False, t + 3 > 11]
+
+
+def _logged_losses(log: str) -> dict[int, str]:
+    """step -> the logged loss fields of that step's line (LeRobot prints `step:N ... loss:x ...`)."""
+    out = {}
+    for line in log.splitlines():
+        m = re.search(r"step:(\d+)\S* .*?(loss:\S+).*?(action_loss:\S+).*?(transition_loss:\S+)", line)
+        if m:
+            out[int(m.group(1))] = " ".join(m.groups()[1:])
+    return out
+
+
+@pytest.mark.slow
+def test_resume_is_exact(tmp_path, backbones):
+    """4 steps straight == 2 steps, then --resume=true for 2 more: same parameters, same logged losses."""
+    data = write_dataset(tmp_path / "data")
+    common = ["--policy.type=jepa_wam", *_policy_flags(backbones), "--dataset.repo_id=local/jepawam_toy",
+              f"--dataset.root={data}", "--batch_size=2", "--num_workers=0", "--log_freq=1", "--save_freq=2",
+              "--wandb.enable=false", "--seed=3", "--steps=4"]
+    straight = _logged_losses(_run([str(BIN / "lerobot-train"), *common, f"--output_dir={tmp_path / 'a'}"], tmp_path))
+    _run([str(BIN / "lerobot-train"), *common, f"--output_dir={tmp_path / 'b'}"], tmp_path)
+    ckpts = tmp_path / "b" / "checkpoints"
+    shutil.rmtree(ckpts / "000004")
+    (ckpts / "last").unlink()
+    (ckpts / "last").symlink_to("000002")
+    resumed = _logged_losses(_run([str(BIN / "lerobot-train"), "--resume=true",
+                                   f"--config_path={ckpts / '000002' / 'pretrained_model' / 'train_config.json'}"],
+                                  tmp_path))
+    assert sorted(resumed) == [3, 4] and all(resumed[s] == straight[s] for s in (3, 4)), (straight, resumed)
+    from safetensors.torch import load_file
+
+    a = load_file(tmp_path / "a" / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors")
+    b = load_file(ckpts / "000004" / "pretrained_model" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.slow
+def test_two_process_training_keeps_ranks_identical(tmp_path, backbones):
+    """torchrun x2 (gloo, CPU) through lerobot-train: identical parameters on both ranks after every step,
+    and the same logged keys on every rank and step (LeRobot all-reduces them)."""
+    data = write_dataset(tmp_path / "data")
+    probe = tmp_path / "probe"
+    probe.mkdir()
+    cmd = [str(BIN / "torchrun"), "--nproc_per_node=2", f"--master_port={_free_port()}",
+           str(SUPPORT / "train_with_rank_probe.py"),
+           "--policy.type=jepa_wam", *_policy_flags(backbones), "--dataset.repo_id=local/jepawam_toy",
+           f"--dataset.root={data}", "--batch_size=1", "--num_workers=0", "--log_freq=1", "--steps=3",
+           "--save_checkpoint=false", "--wandb.enable=false", f"--output_dir={tmp_path / 'out'}"]
+    env_probe = {"JEPAWAM_PROBE_DIR": str(probe)}
+    os.environ.update(env_probe)
+    try:
+        log = _run(cmd, tmp_path)
+    finally:
+        os.environ.pop("JEPAWAM_PROBE_DIR")
+    assert "2 x 1 = 2" in log or "Effective batch size" in log
+    ranks = [[json.loads(line) for line in (probe / f"rank{r}.jsonl").read_text().splitlines()] for r in (0, 1)]
+    assert len(ranks[0]) == len(ranks[1]) == 3
+    assert [s["params"] for s in ranks[0]] == [s["params"] for s in ranks[1]]
+    assert all(s["logged"] == ["action_loss", "transition_loss"] for r in ranks for s in r)

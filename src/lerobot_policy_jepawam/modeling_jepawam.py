@@ -12,6 +12,7 @@ One batch, top to bottom (`JepaWamModel.forward`):
 
 import logging
 from collections import deque
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -108,6 +109,10 @@ class JepaWamPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         self.model = JepaWamModel(config, from_checkpoint_dir)
+        # Training noise, flow times and dropout are drawn from a stream seeded by (run seed, step, rank),
+        # both saved with the weights: a resumed run replays exactly, whatever else the loop draws.
+        self.register_buffer("rng_seed", torch.tensor(torch.initial_seed() % 2**62, dtype=torch.long))
+        self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         if dataset_meta is not None:
             _warn_if_offset_exceeds_episodes(config, dataset_meta)
         self.reset()
@@ -160,7 +165,24 @@ class JepaWamPolicy(PreTrainedPolicy):
 
     # --- training -------------------------------------------------------------------------------
 
+    def update(self) -> None:
+        """Called by lerobot-train after every optimizer step."""
+        self.train_step += 1
+
+    @contextmanager
+    def _step_rng(self):
+        rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+        seed = (int(self.rng_seed) * 1_000_003 + int(self.train_step) * 7_919 + rank) % 2**62
+        devices = [torch.cuda.current_device()] if self.rng_seed.is_cuda else []
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(seed)
+            yield
+
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        with self._step_rng():
+            return self._forward(batch)
+
+    def _forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         images, future = self._images(batch)
         if self.config.transition_loss_weight <= 0:
             future = None

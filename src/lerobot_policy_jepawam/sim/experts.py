@@ -1,0 +1,61 @@
+"""Scripted experts for the Fetch language tasks. They read the simulator's ground truth
+(`FetchLanguageEnv.privileged_state`) and are stateless, so they recover from perturbed states —
+which is what DART-style noisy demonstrations need."""
+
+import numpy as np
+
+STEP = 0.05  # Fetch moves the gripper by 5 cm per unit of action
+
+
+def _toward(target: np.ndarray, grip: np.ndarray, gain: float = 1.0) -> np.ndarray:
+    return np.clip(gain * (target - grip) / STEP, -1.0, 1.0)
+
+
+def reach(s: dict) -> np.ndarray:
+    return np.append(_toward(s["goal"], s["grip"], 1.5), 0.0)
+
+
+def pick_place(s: dict) -> np.ndarray:
+    grip, obj, goal = s["grip"], s["object"], s["goal"]
+    xy_gap = np.linalg.norm(obj[:2] - grip[:2])
+    held = xy_gap < 0.02 and abs(obj[2] - grip[2]) < 0.02 and s["fingers"].sum() < 0.05
+    if held:
+        return np.append(_toward(goal, grip, 1.5), -1.0)
+    if xy_gap > 0.015:  # hover above the block, fingers open, before going down
+        target = obj + np.array([0.0, 0.0, 0.06])
+        if grip[2] < obj[2] + 0.03:  # too low: rise first so the fingers clear the block
+            target = np.array([grip[0], grip[1], obj[2] + 0.06])
+        return np.append(_toward(target, grip, 1.5), 1.0)
+    if grip[2] - obj[2] > 0.01:
+        return np.append(_toward(obj, grip, 1.5), 1.0)
+    return np.array([0.0, 0.0, 0.0, -1.0])
+
+
+def push(s: dict) -> np.ndarray:
+    grip, obj, goal = s["grip"], s["object"], s["goal"]
+    to_goal = goal[:2] - obj[:2]
+    direction = to_goal / max(np.linalg.norm(to_goal), 1e-6)
+    rel = grip[:2] - obj[:2]
+    along = rel @ direction
+    lateral = np.linalg.norm(rel - along * direction)
+    behind = obj[:2] - 0.055 * direction
+    if along > -0.035 or lateral > 0.02:  # not yet behind the block: go around it from above
+        if np.linalg.norm(grip[:2] - behind) > 0.012:
+            height = obj[2] + 0.06 if np.linalg.norm(rel) < 0.08 or grip[2] > obj[2] + 0.02 else grip[2]
+            if grip[2] < obj[2] + 0.04 and np.linalg.norm(rel) < 0.08:
+                return np.array([0.0, 0.0, 1.0, 0.0])
+            return np.append(_toward(np.append(behind, height), grip, 1.5), 0.0)
+        return np.append(_toward(np.append(behind, obj[2]), grip, 1.5), 0.0)
+    if grip[2] > obj[2] + 0.01:
+        return np.append(_toward(np.append(behind, obj[2]), grip, 1.5), 0.0)
+    # Behind and low: push along the goal direction, steering out lateral drift.
+    target = goal[:2] - 0.03 * direction + (obj[:2] - (grip[:2] - along * direction)) * 0.5
+    move = _toward(np.append(target, obj[2]), grip, 1.0)
+    return np.append(move, 0.0)
+
+
+EXPERTS = {"reach": reach, "push": push, "pick_place": pick_place}
+
+
+def expert_action(state: dict) -> np.ndarray:
+    return EXPERTS[state["task"]](state).astype(np.float32)

@@ -1,0 +1,122 @@
+"""A language-conditioned, two-camera MuJoCo task on gymnasium-robotics' Fetch arm.
+
+Three tasks share one env type; each has an English instruction, and with `task="all"` a rollout draws
+its task at random, so a multi-task policy must read the instruction to know which goal test applies.
+The two fixed cameras look at the table from the front and from the side (the stock head and gripper
+cameras see little of it at the default pose). Rendering uses the fast settings that keep software
+OpenGL at a few ms per view: no multisampling, shadows or reflections. The goal marker is drawn twice its
+stock radius (a visual change only) so that it spans a few pixels at ~100 px.
+"""
+
+import mujoco
+import numpy as np
+import gymnasium as gym
+from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
+from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
+from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
+
+TASKS = {
+    "reach": (MujocoFetchReachEnv, "reach the red target with the gripper"),
+    "push": (MujocoFetchPushEnv, "push the black block to the red target"),
+    "pick_place": (MujocoFetchPickAndPlaceEnv, "pick up the black block and place it at the red target"),
+}
+CAMERAS = {  # name: (azimuth, elevation, distance) around the table centre
+    "front": (180.0, -45.0, 0.85),
+    "side": (90.0, -45.0, 0.9),
+}
+LOOKAT = (1.3, 0.75, 0.45)
+STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
+EPISODE_LENGTH = 50
+
+
+class FetchLanguageEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+
+    def __init__(self, task: str = "reach", image_size: int = 128, episode_length: int = EPISODE_LENGTH):
+        if task != "all" and task not in TASKS:
+            raise ValueError(f"unknown task {task!r}: choose one of {sorted(TASKS)} or 'all'")
+        self.task_choice = task
+        self.image_size = image_size
+        self._max_episode_steps = episode_length
+        self._sims: dict = {}
+        self._renderers: dict[str, mujoco.Renderer] = {}
+        self.observation_space = gym.spaces.Dict({
+            "pixels": gym.spaces.Dict({
+                cam: gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8) for cam in CAMERAS
+            }),
+            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float64),
+        })
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+        self._select(task if task != "all" else "reach")
+
+    def _select(self, task: str) -> None:
+        if task not in self._sims:
+            sim = TASKS[task][0]()
+            target = mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_SITE, "target0")
+            sim.model.site_size[target] *= 2.0
+            sim.model.vis.quality.offsamples = 0
+            self._sims[task] = sim
+            self._renderers[task] = mujoco.Renderer(sim.model, self.image_size, self.image_size)
+        self.current = task
+        self.sim = self._sims[task]
+        self.task = self.task_description = TASKS[task][1]
+
+    # --- gym API -------------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if self.task_choice == "all":
+            self._select(list(TASKS)[int(self.np_random.integers(len(TASKS)))])
+        self._last, _ = self.sim.reset(seed=int(self.np_random.integers(2**31)))
+        self.steps = 0
+        return self._observation(), {"is_success": self.is_success(), "task": self.task}
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self._last, _, _, _, _ = self.sim.step(action)
+        self.steps += 1
+        success = self.is_success()
+        truncated = self.steps >= self._max_episode_steps
+        return self._observation(), float(success), success, truncated, {"is_success": success, "task": self.task}
+
+    def render(self) -> np.ndarray:
+        return self._render("front")
+
+    def close(self):
+        for renderer in self._renderers.values():
+            renderer.close()
+        for sim in self._sims.values():
+            sim.close()
+
+    # --- what the policy and the expert see ----------------------------------------------------
+
+    def is_success(self) -> bool:
+        return bool(self.sim._is_success(self._last["achieved_goal"], self.sim.goal))
+
+    def _observation(self) -> dict:
+        obs = self._last["observation"]
+        if self.sim.has_object:  # drop object entries: the policy has to find the block in the images
+            proprio = np.concatenate([obs[0:3], obs[9:11], obs[20:25]])
+        else:
+            proprio = obs
+        return {"pixels": {cam: self._render(cam) for cam in CAMERAS}, "agent_pos": proprio.astype(np.float64)}
+
+    def _render(self, camera: str) -> np.ndarray:
+        self.sim._render_callback()  # moves the target marker to the goal
+        azimuth, elevation, distance = CAMERAS[camera]
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        cam.lookat[:], cam.azimuth, cam.elevation, cam.distance = LOOKAT, azimuth, elevation, distance
+        renderer = self._renderers[self.current]
+        renderer.update_scene(self.sim.data, camera=cam)
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        return renderer.render().copy()
+
+    def privileged_state(self) -> dict:
+        """Ground truth the scripted experts use (never given to the policy)."""
+        obs = self._last["observation"]
+        state = {"grip": obs[0:3].copy(), "goal": self.sim.goal.copy(), "task": self.current}
+        if self.sim.has_object:
+            state |= {"object": obs[3:6].copy(), "fingers": obs[9:11].copy()}
+        return state

@@ -1,0 +1,41 @@
+"""`lerobot-train`, with a probe that records, per rank and optimizer step, a digest of every parameter
+and the keys the policy logged. Multi-process tests launch it with torchrun and compare the ranks."""
+
+import hashlib
+import json
+import os
+import sys
+
+import torch
+
+from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy
+
+PROBE_DIR = os.environ["JEPAWAM_PROBE_DIR"]
+RANK = int(os.environ.get("RANK", "0"))
+_forward = JepaWamPolicy.forward
+_logged: list[list[str]] = []
+
+
+def forward(self, batch):
+    loss, logs = _forward(self, batch)
+    _logged.append(sorted(logs))
+    return loss, logs
+
+
+def update(self):
+    digest = hashlib.sha256()
+    for name, param in sorted(self.named_parameters()):
+        digest.update(name.encode())
+        digest.update(param.detach().cpu().contiguous().numpy().tobytes())
+    with open(os.path.join(PROBE_DIR, f"rank{RANK}.jsonl"), "a") as f:
+        f.write(json.dumps({"params": digest.hexdigest(), "logged": _logged[-1]}) + "\n")
+
+
+JepaWamPolicy.forward = forward
+JepaWamPolicy.update = update
+
+if __name__ == "__main__":
+    from lerobot.scripts.lerobot_train import main
+
+    torch.set_num_threads(1)
+    sys.exit(main())
