@@ -197,3 +197,28 @@ def test_two_process_training_keeps_ranks_identical(tmp_path, backbones):
     assert len(ranks[0]) == len(ranks[1]) == 3
     assert [s["params"] for s in ranks[0]] == [s["params"] for s in ranks[1]]
     assert all(s["logged"] == ["action_loss", "transition_loss"] for r in ranks for s in r)
+
+
+def test_env_type_resolves_through_lerobot_parser_after_install(tmp_path):
+    code = (
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "register_third_party_plugins()\n"
+        "import draccus\n"
+        "from lerobot.envs.configs import EnvConfig\n"
+        "cfg = draccus.parse(EnvConfig, args=['--type=jepawam_fetch', '--task=push', '--image_size=96'])\n"
+        "assert type(cfg).__name__ == 'JepaWamFetchEnvConfig' and cfg.features['pixels/front'].shape == (96, 96, 3)\n"
+    )
+    _run([sys.executable, "-c", code], tmp_path)
+
+
+@pytest.mark.slow
+def test_quickstart_smoke_runs_end_to_end(tmp_path):
+    out = tmp_path / "qs"
+    log = _run([str(BIN / "jepawam-quickstart"), "--smoke", f"--output_dir={out}"], tmp_path, timeout=900)
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["success_pc"]["trained"]) == {"reach", "push", "pick_place"}
+    assert (out / "training_loss.png").stat().st_size > 0 and list(out.glob("rollout_*.mp4"))
+    assert "untrained" in log
+    proc = subprocess.run([str(BIN / "jepawam-quickstart"), "--smoke", f"--output_dir={out}"],
+                          capture_output=True, text=True)
+    assert proc.returncode != 0 and "--overwrite" in proc.stderr  # an earlier run is never clobbered silently

@@ -32,6 +32,32 @@ PRESETS: dict[str, dict] = {
         "future_offset": 50,
         "action_prediction": "x",
     },
+    # Trains in minutes on 2 CPU cores (the quickstart on the embedded Fetch tasks). No pretrained weights
+    # exist offline, so Qwen is trained fully instead of through LoRA; V-JEPA stays frozen, as in the paper.
+    # `qwen_model` (e.g. `lerobot_policy_jepawam.tiny.write_tiny_qwen`) and `vjepa_checkpoint` stay yours.
+    "tiny": {
+        "camera_keys": ["observation.images.front", "observation.images.side"],
+        "vjepa_preset": "vit_tiny_96",
+        "vjepa_checkpoint": None,
+        "use_lora": False,
+        "num_action_placeholders": 16,
+        "action_placeholder_token_id": 100,
+        "transition_hidden_dim": 128,
+        "action_expert_layers": 4,
+        "action_expert_heads": 4,
+        "action_expert_head_dim": 16,
+        "action_expert_hidden_size": 128,
+        "action_expert_dropout": 0.0,
+        "num_future_tokens": 8,
+        "chunk_size": 8,
+        "n_action_steps": 4,
+        "future_offset": 8,
+        "dtype": "float32",
+        "optimizer_lr": 1e-3,
+        "scheduler_warmup_steps": 100,
+        "scheduler_decay_steps": 3_000,
+        "scheduler_decay_lr": 5e-5,
+    },
 }
 
 

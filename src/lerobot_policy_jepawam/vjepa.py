@@ -54,8 +54,10 @@ class VJEPASpec:
 VJEPA_PRESETS = {
     "vit_large": VJEPASpec(embed_dim=1024, depth=24, num_heads=16, mlp_hidden_dim=4096),
     "vit_giant": VJEPASpec(embed_dim=1408, depth=40, num_heads=22, mlp_hidden_dim=6144),
-    # Same code path at a size that runs in milliseconds on a CPU (head_dim 16: 4+4+4 rotated dims).
+    # Same code path at sizes that run in milliseconds on a CPU (head_dim 16: 4+4+4 rotated dims):
+    # tests use the first, the CPU quickstart the second (12x12 patches of 8 px at 96 px).
     "vit_tiny": VJEPASpec(embed_dim=64, depth=2, num_heads=4, mlp_hidden_dim=128, img_size=64),
+    "vit_tiny_96": VJEPASpec(embed_dim=64, depth=2, num_heads=4, mlp_hidden_dim=128, img_size=96, patch_size=8),
 }
 
 

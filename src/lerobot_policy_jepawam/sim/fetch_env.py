@@ -8,9 +8,13 @@ OpenGL at a few ms per view: no multisampling, shadows or reflections. The goal 
 stock radius (a visual change only) so that it spans a few pixels at ~100 px.
 """
 
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless software rendering; must precede the mujoco import
+
+import gymnasium as gym
 import mujoco
 import numpy as np
-import gymnasium as gym
 from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
 from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
 from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv

@@ -1,0 +1,172 @@
+"""`jepawam-quickstart`: the project's main job on a bare CPU machine, with LeRobot's own CLIs.
+
+    scripted demos (jepawam-demos) -> lerobot-train --policy.type=jepa_wam -> lerobot-eval
+
+on the embedded Fetch language tasks, and the same evaluation of the same policy before training, on the
+same seeds. No hub, no GPU: the backbones are tiny random stand-ins written in the official formats
+(`lerobot_policy_jepawam.tiny`), V-JEPA frozen, Qwen trained fully (`--policy.preset=tiny`).
+
+Writes to --output_dir: results.json (per-task success, trained vs untrained), training_loss.png (action
+and transition losses), rollout_<task>.mp4, and the logs, datasets and checkpoints behind them.
+"""
+
+import argparse
+import json
+import re
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+REPO_ID = "local/jepawam_fetch"
+IMAGE_SIZE = 96
+EVAL_SEED = 1000
+BIN = Path(sys.executable).parent
+
+
+@dataclass
+class Plan:
+    tasks: str = "reach,push,pick_place"
+    num_episodes: int = 100  # demonstrations per task
+    steps: int = 900
+    batch_size: int = 32
+    eval_episodes: int = 20  # per task
+    seed: int = 1
+
+
+SMOKE = Plan(num_episodes=2, steps=3, batch_size=4, eval_episodes=2)
+
+
+def _run(cmd: list[str], log: Path) -> str:
+    """Run a CLI, echo its output and keep it in `log`."""
+    print("$", " ".join(cmd), flush=True)
+    lines = []
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1) as proc, \
+            log.open("w") as sink:
+        for line in proc.stdout:
+            sink.write(line)
+            lines.append(line)
+            if re.search(r"step:\d|pc_success|Error|error:", line):
+                print("  " + line.rstrip()[-200:], flush=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"command failed ({proc.returncode}); see {log}:\n{''.join(lines[-40:])}")
+    return "".join(lines)
+
+
+def _policy_flags(backbones: Path) -> list[str]:
+    return ["--policy.type=jepa_wam", "--policy.preset=tiny", f"--policy.qwen_model={backbones / 'qwen'}",
+            f"--policy.vjepa_checkpoint={backbones / 'vjepa2_1_tiny.pt'}", "--policy.device=cpu",
+            "--policy.push_to_hub=false"]
+
+
+def _write_untrained(out: Path, backbones: Path, data: Path, seed: int) -> Path:
+    """The policy lerobot-train starts from (same config, same seed), saved as a checkpoint."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
+    from lerobot.utils.random_utils import set_seed
+
+    cfg = make_policy_config("jepa_wam", preset="tiny", qwen_model=str(backbones / "qwen"),
+                             vjepa_checkpoint=str(backbones / "vjepa2_1_tiny.pt"), device="cpu", push_to_hub=False)
+    meta = LeRobotDatasetMetadata(REPO_ID, root=data)
+    set_seed(seed)
+    policy = make_policy(cfg, ds_meta=meta)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(out)
+    return out
+
+
+def _evaluate(name: str, checkpoint: Path, out: Path, plan: Plan) -> dict[str, float]:
+    eval_dir = out / f"eval_{name}"
+    _run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
+          "--env.type=jepawam_fetch", f"--env.task={plan.tasks}", f"--env.image_size={IMAGE_SIZE}",
+          f"--eval.n_episodes={plan.eval_episodes}", f"--eval.batch_size={min(plan.eval_episodes, 10)}",
+          "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}"], out / f"eval_{name}.log")
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    return {task: info["per_group"][task]["pc_success"] for task in plan.tasks.split(",")}
+
+
+def _plot_losses(log: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(int(m[1]), float(m[2]), float(m[3])) for m in
+            re.finditer(r"step:(\d+)\S* .*?action_loss:([0-9.]+) transition_loss:([0-9.]+)", log)]
+    if not rows:
+        return
+    steps, action, transition = zip(*rows)
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    ax.plot(steps, action, label="action loss (flow matching)")
+    ax.plot(steps, transition, label="transition loss (patch cosine)")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("loss")
+    ax.set_title("JEPA-WAM tiny on the Fetch language tasks")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def run(out: Path, plan: Plan) -> dict:
+    from .sim.demos import record
+    from .sim.fetch_env import TASKS
+    from .tiny import write_tiny_qwen, write_tiny_vjepa
+
+    start = time.time()
+    backbones = out / "backbones"
+    write_tiny_qwen(backbones / "qwen", corpus=[instruction for _, instruction in TASKS.values()], hidden_size=128)
+    write_tiny_vjepa(backbones / "vjepa2_1_tiny.pt", preset="vit_tiny_96", seed=plan.seed)
+
+    data = out / "data"
+    expert = record(plan.tasks.split(","), plan.num_episodes, REPO_ID, data, image_size=IMAGE_SIZE, video=False,
+                    seed=plan.seed)
+
+    train_dir = out / "train"
+    log = _run([str(BIN / "lerobot-train"), *_policy_flags(backbones), f"--dataset.repo_id={REPO_ID}",
+                f"--dataset.root={data}", f"--steps={plan.steps}", f"--batch_size={plan.batch_size}",
+                f"--save_freq={plan.steps}", f"--log_freq={max(1, min(25, plan.steps))}", "--num_workers=1",
+                f"--seed={plan.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
+    _plot_losses(log, out / "training_loss.png")
+    trained = train_dir / "checkpoints" / "last" / "pretrained_model"
+    untrained = _write_untrained(out / "untrained" / "pretrained_model", backbones, data, plan.seed)
+
+    results = {"untrained": _evaluate("untrained", untrained, out, plan),
+               "trained": _evaluate("trained", trained, out, plan)}
+    for task in plan.tasks.split(","):
+        videos = sorted((out / "eval_trained" / "videos").glob(f"{task}_*/*.mp4"))
+        if videos:
+            shutil.copy(videos[0], out / f"rollout_{task}.mp4")
+    summary = {"plan": asdict(plan), "expert_success_with_dart_noise": expert, "success_pc": results,
+               "wall_minutes": round((time.time() - start) / 60, 1)}
+    (out / "results.json").write_text(json.dumps(summary, indent=2))
+    print(f"\n{'task':<12}{'untrained':>11}{'trained':>9}   ({plan.eval_episodes} episodes each, seed {EVAL_SEED})")
+    for task in plan.tasks.split(","):
+        print(f"{task:<12}{results['untrained'][task]:>10.0f}%{results['trained'][task]:>8.0f}%")
+    print(f"wall time {summary['wall_minutes']} min; outputs in {out}")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--output_dir", type=Path, default=Path("outputs/quickstart"))
+    parser.add_argument("--smoke", action="store_true", help="2 demos per task, 3 steps, 2 eval episodes (CI)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --output_dir")
+    for name, default in asdict(Plan()).items():
+        parser.add_argument(f"--{name}", type=type(default), default=None, help=f"default {default}")
+    args = parser.parse_args(argv)
+    plan = SMOKE if args.smoke else Plan()
+    plan = Plan(**{k: v if getattr(args, k) is None else getattr(args, k) for k, v in asdict(plan).items()})
+    if args.output_dir.exists() and any(args.output_dir.iterdir()):
+        if not args.overwrite:
+            parser.error(f"{args.output_dir} already holds a run; pass --overwrite or another --output_dir")
+        shutil.rmtree(args.output_dir)
+    args.output_dir.mkdir(parents=True, exist_ok=True)
+    run(args.output_dir, plan)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,101 @@
+"""`jepawam-demos`: roll out the scripted experts and write a LeRobotDataset v3 to disk.
+
+Demonstrations are DART-style: the env executes the expert action plus Gaussian noise, while the clean
+expert action is recorded, so the data covers the states a slightly wrong policy will visit. Only
+successful rollouts are kept; the success rate of the (noisy) rollouts is printed per task.
+
+    jepawam-demos --env.task=reach,push,pick_place --num_episodes=100 --repo_id=local/fetch --root=DIR
+"""
+
+import argparse
+import shutil
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .config import CAMERA_NAMES, STATE_DIM, TASK_NAMES
+
+
+def dataset_features(image_size: int, video: bool) -> dict:
+    image = {"dtype": "video" if video else "image", "shape": (image_size, image_size, 3),
+             "names": ["height", "width", "channels"]}
+    return {
+        **{f"observation.images.{cam}": dict(image) for cam in CAMERA_NAMES},
+        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
+        "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "gripper"]},
+    }
+
+
+def record(tasks: list[str], num_episodes: int, repo_id: str, root: Path, image_size: int = 128,
+           episode_length: int = 50, dart_noise: float = 0.3, video: bool = True, seed: int = 0,
+           overwrite: bool = False) -> dict[str, float]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from .experts import expert_action
+    from .fetch_env import FetchLanguageEnv
+
+    if root.exists():
+        if not overwrite:
+            raise FileExistsError(f"{root} exists; pass --overwrite to replace it or choose another --root")
+        shutil.rmtree(root)
+    dataset = LeRobotDataset.create(repo_id, fps=25, features=dataset_features(image_size, video), root=root,
+                                    use_videos=video)
+    rng = np.random.default_rng(seed)
+    rates = {}
+    for task in tasks:
+        env = FetchLanguageEnv(task, image_size=image_size, episode_length=episode_length)
+        kept = 0
+        bar = tqdm(range(num_episodes), desc=f"demos {task}", unit="ep")
+        for episode in bar:
+            obs, _ = env.reset(seed=seed * 100_003 + episode)
+            frames, success = [], False
+            for _ in range(episode_length):
+                action = expert_action(env.privileged_state())
+                frames.append({
+                    **{f"observation.images.{cam}": obs["pixels"][cam] for cam in CAMERA_NAMES},
+                    "observation.state": obs["agent_pos"].astype(np.float32),
+                    "action": action,
+                    "task": env.task_description,
+                })
+                noisy = np.clip(action + rng.normal(0.0, dart_noise, 4), -1.0, 1.0)
+                obs, _, success, truncated, _ = env.step(noisy)
+                if success or truncated:
+                    break
+            if success:
+                for frame in frames:
+                    dataset.add_frame(frame)
+                dataset.save_episode()
+                kept += 1
+            bar.set_postfix(success=f"{kept / (episode + 1):.0%}")
+        rates[task] = kept / num_episodes
+        env.close()
+    dataset.finalize()
+    return rates
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env.task", dest="task", default="reach,push,pick_place",
+                        help=f"comma list of {TASK_NAMES}")
+    parser.add_argument("--env.image_size", dest="image_size", type=int, default=128)
+    parser.add_argument("--env.episode_length", dest="episode_length", type=int, default=50)
+    parser.add_argument("--num_episodes", type=int, default=100, help="rollouts per task")
+    parser.add_argument("--repo_id", default="local/jepawam_fetch")
+    parser.add_argument("--root", type=Path, required=True)
+    parser.add_argument("--dart_noise", type=float, default=0.3, help="std of the executed-action noise")
+    parser.add_argument("--video", action=argparse.BooleanOptionalAction, default=True,
+                        help="store cameras as videos (default) or as PNG frames")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    tasks = [t.strip() for t in args.task.split(",") if t.strip()]
+    unknown = sorted(set(tasks) - set(TASK_NAMES))
+    if unknown:
+        parser.error(f"unknown --env.task {unknown}; choose from {TASK_NAMES}")
+    rates = record(tasks, args.num_episodes, args.repo_id, args.root, args.image_size, args.episode_length,
+                   args.dart_noise, args.video, args.seed, args.overwrite)
+    for task, rate in rates.items():
+        print(f"expert success with DART noise {args.dart_noise}: {task} {rate:.0%} "
+              f"({round(rate * args.num_episodes)}/{args.num_episodes} episodes kept)")
+    print(f"dataset written to {args.root}")

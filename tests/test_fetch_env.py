@@ -1,0 +1,86 @@
+"""The embedded Fetch language tasks: env contract, scripted experts, dataset writer, LeRobot registration."""
+
+import numpy as np
+import pytest
+from conftest import CAMERAS as _  # noqa: F401  (shared fixtures)
+
+from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, STATE_DIM, TASK_NAMES, JepaWamFetchEnvConfig
+from lerobot_policy_jepawam.sim.experts import expert_action
+from lerobot_policy_jepawam.sim.fetch_env import TASKS, FetchLanguageEnv
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_reset_step_render_shapes_and_camera_order(task):
+    env = FetchLanguageEnv(task, image_size=64)
+    obs, info = env.reset(seed=0)
+    assert list(obs["pixels"]) == list(CAMERA_NAMES) == ["front", "side"]
+    assert all(img.shape == (64, 64, 3) and img.dtype == np.uint8 for img in obs["pixels"].values())
+    assert obs["agent_pos"].shape == (STATE_DIM,) and "is_success" in info
+    assert not np.array_equal(obs["pixels"]["front"], obs["pixels"]["side"])  # two distinct views
+    obs2, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert obs2["agent_pos"].shape == (STATE_DIM,) and isinstance(info["is_success"], bool)
+    assert env.render().shape == (64, 64, 3)
+    assert env.task == env.task_description == TASKS[task][1] and env._max_episode_steps == 50
+    env.close()
+
+
+def test_each_task_has_its_own_instruction_and_all_mixes_them():
+    assert len({instruction for _, instruction in TASKS.values()}) == len(TASKS)
+    env = FetchLanguageEnv("all", image_size=32)
+    seen = {env.reset(seed=s)[1]["task"] for s in range(12)}
+    assert seen == {instruction for _, instruction in TASKS.values()}
+
+
+def test_the_goal_is_only_in_the_images():
+    env = FetchLanguageEnv("reach", image_size=64)
+    a, _ = env.reset(seed=1)
+    b, _ = env.reset(seed=2)
+    assert np.allclose(a["agent_pos"], b["agent_pos"])  # same start pose, different goals
+    assert not np.array_equal(a["pixels"]["front"], b["pixels"]["front"])
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_expert_solves_its_task_on_fixed_seeds(task):
+    env = FetchLanguageEnv(task, image_size=16)
+    solved = 0
+    for seed in range(20):
+        env.reset(seed=seed)
+        for _ in range(env._max_episode_steps):
+            _, _, success, truncated, _ = env.step(expert_action(env.privileged_state()))
+            if success or truncated:
+                break
+        solved += success
+    assert solved >= 19, f"{task}: {solved}/20"
+
+
+def test_env_config_builds_vector_envs_per_task():
+    cfg = JepaWamFetchEnvConfig(task="reach,push", image_size=32)
+    envs = cfg.create_envs(n_envs=2, use_async_envs=False)
+    assert list(envs) == ["reach", "push"]
+    vec = envs["push"][0]
+    obs, _ = vec.reset(seed=0)
+    assert obs["pixels"]["front"].shape == (2, 32, 32, 3)
+    assert list(vec.call("task_description")) == [TASKS["push"][1]] * 2
+    assert cfg.features_map["pixels/side"] == "observation.images.side"
+    with pytest.raises(ValueError, match="env.task"):
+        JepaWamFetchEnvConfig(task="fly")
+
+
+def test_demos_write_a_lerobot_dataset_with_future_frames(tmp_path):
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_policy_jepawam.sim.demos import record
+
+    rates = record(["reach", "push"], 2, "local/fetch", tmp_path / "data", image_size=32, video=True)
+    assert rates["reach"] == 1.0
+    ds = LeRobotDataset("local/fetch", root=tmp_path / "data",
+                        delta_timestamps={"observation.images.front": [0, 8 / 25], "action": [0, 1 / 25]})
+    assert ds.meta.total_episodes == 2 + round(2 * rates["push"])
+    assert set(ds.meta.tasks.index) == {TASKS["reach"][1], TASKS["push"][1]}
+    last = ds.meta.episodes["dataset_to_index"][0] - 1  # last frame of the first episode
+    item = ds[int(last)]
+    assert item["observation.images.front"].shape == (2, 3, 32, 32)
+    assert torch.equal(item["observation.images.front"][0], item["observation.images.front"][1])  # clamped
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        record(["reach"], 1, "local/fetch", tmp_path / "data", image_size=32)
