@@ -198,6 +198,10 @@ def test_bad_inputs_name_the_key(make_config):
         policy.select_action(obs | {OBS_STATE: bad_state})
     with pytest.raises(ValueError, match="task"):
         policy.select_action(obs | {"task": ["", "go"]})
+    with pytest.raises(KeyError, match="task"):
+        policy.select_action({k: v for k, v in obs.items() if k != "task"})
+    with pytest.raises(ValueError, match="channels first"):
+        policy.select_action(obs | {"observation.images.front": obs["observation.images.front"].permute(0, 2, 3, 1)})
     with pytest.raises(ValueError, match="max_prompt_tokens"):
         policy.select_action(obs | {"task": ["word " * 200, "go"]})
 
@@ -205,3 +209,13 @@ def test_bad_inputs_name_the_key(make_config):
 def test_config_checks_cameras_against_features(make_config):
     with pytest.raises(ValueError, match=r"observation.images.top.*--policy.camera_keys"):
         JepaWamPolicy(make_config(camera_keys=["observation.images.front", "observation.images.top"]))
+
+
+def test_cached_condition_keys_values_match_the_plain_euler_loop(make_config):
+    expert = _policy(make_config).eval().model.action_expert
+    context, state, noise = torch.randn(2, 64, 64), torch.randn(2, 6), torch.randn(2, 4, 4)
+    x = noise.clone()
+    for k in range(expert.num_inference_steps):  # reference: keys/values recomputed at every step
+        t = torch.full((2,), k / expert.num_inference_steps)
+        x = x + expert.velocity(x, t, state, context) / expert.num_inference_steps
+    torch.testing.assert_close(expert.sample(context, state, noise), x, atol=1e-5, rtol=1e-5)

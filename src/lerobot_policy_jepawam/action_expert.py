@@ -10,6 +10,7 @@ is the state dropout of the authors' head and x-prediction (the paper's RoboTwin
 """
 
 from collections import OrderedDict
+from contextlib import contextmanager
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -96,7 +97,36 @@ class FlowMatchingActionExpert(nn.Module):
         x = noise if noise is not None else torch.randn(b, self.horizon, self.action_dim, device=context.device)
         x = x.to(context.dtype)
         dt = 1.0 / self.num_inference_steps
-        for k in range(self.num_inference_steps):
-            t = torch.full((b,), k * dt, device=context.device, dtype=x.dtype)
-            x = x + dt * self.velocity(x, t, state, context)
+        with self._fixed_condition(context):
+            for k in range(self.num_inference_steps):
+                t = torch.full((b,), k * dt, device=context.device, dtype=x.dtype)
+                x = x + dt * self.velocity(x, t, state, context)
         return x
+
+    @contextmanager
+    def _fixed_condition(self, context: Tensor):
+        """C_t is the same for every Euler step of a chunk: project it to each cross-attention layer's keys
+        and values once, not once per step."""
+        layers = [block.attn1 for block in self.model.transformer_blocks if block.is_cross_attention]
+        saved = [attn.processor for attn in layers]
+        for attn in layers:
+            key, value = (proj(context).unflatten(-1, (attn.heads, -1)).transpose(1, 2)
+                          for proj in (attn.to_k, attn.to_v))
+            attn.processor = _FixedKeyValueAttention(key, value)
+        try:
+            yield
+        finally:
+            for attn, processor in zip(layers, saved):
+                attn.processor = processor
+
+
+class _FixedKeyValueAttention:
+    """A diffusers attention processor (SDPA, as the default one) over precomputed keys and values."""
+
+    def __init__(self, key: Tensor, value: Tensor):
+        self.key, self.value = key, value
+
+    def __call__(self, attn, hidden_states: Tensor, encoder_hidden_states=None, attention_mask=None, **kwargs):
+        query = attn.to_q(hidden_states).unflatten(-1, (attn.heads, -1)).transpose(1, 2)
+        out = F.scaled_dot_product_attention(query, self.key, self.value).transpose(1, 2).flatten(2)
+        return attn.to_out[1](attn.to_out[0](out))
