@@ -48,6 +48,7 @@ PRESETS: dict[str, dict] = {
         "action_expert_head_dim": 16,
         "action_expert_hidden_size": 128,
         "action_expert_dropout": 0.0,
+        "state_dropout": 0.0,  # the gripper position is half of what a reach needs; don't hide it
         "num_future_tokens": 8,
         "chunk_size": 8,
         "n_action_steps": 4,

@@ -118,7 +118,8 @@ def run(out: Path, plan: Plan) -> dict:
 
     start = time.time()
     backbones = out / "backbones"
-    write_tiny_qwen(backbones / "qwen", corpus=[instruction for _, instruction in TASKS.values()], hidden_size=128)
+    write_tiny_qwen(backbones / "qwen", corpus=[instruction for _, instruction in TASKS.values()], hidden_size=128,
+                    init_std=0.3)
     write_tiny_vjepa(backbones / "vjepa2_1_tiny.pt", preset="vit_tiny_96", seed=plan.seed)
 
     data = out / "data"

@@ -20,9 +20,13 @@ QWEN_SPECIALS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]
 
 
 def write_tiny_qwen(directory: str | Path, corpus: Iterable[str] = (), hidden_size: int = 64,
-                    num_layers: int = 2, vocab_size: int = 512, seed: int = 0) -> Path:
+                    num_layers: int = 2, vocab_size: int = 512, init_std: float = 0.02, seed: int = 0) -> Path:
     """A random Qwen2 trunk and a byte-level BPE tokenizer trained on the prompt template (plus
-    `corpus`), saved like a hub snapshot of Qwen/Qwen2.5-0.5B."""
+    `corpus`), saved like a hub snapshot of Qwen/Qwen2.5-0.5B.
+
+    To be *trained* from scratch, use a wide `init_std` (the quickstart uses 0.3): at Qwen's 0.02 the
+    random attention is uniform over the few hundred tokens, the placeholder states come out the same for
+    every image, and it takes far more steps than a CPU affords before the action expert sees the scene."""
     directory = Path(directory)
     texts = [build_prompt(t) for t in corpus] + [build_prompt("pick up the block"), SYSTEM_PROMPT]
     bpe = Tokenizer(models.BPE())
@@ -40,7 +44,7 @@ def write_tiny_qwen(directory: str | Path, corpus: Iterable[str] = (), hidden_si
     config = Qwen2Config(
         vocab_size=len(tokenizer), hidden_size=hidden_size, intermediate_size=2 * hidden_size,
         num_hidden_layers=num_layers, num_attention_heads=4, num_key_value_heads=2,
-        max_position_embeddings=4096, tie_word_embeddings=True,
+        max_position_embeddings=4096, tie_word_embeddings=True, initializer_range=init_std,
     )
     Qwen2Model(config).save_pretrained(directory)
     return directory
