@@ -203,9 +203,13 @@ def test_env_type_resolves_through_lerobot_parser_after_install(tmp_path):
     code = (
         "from lerobot.utils.import_utils import register_third_party_plugins\n"
         "register_third_party_plugins()\n"
+        "from dataclasses import dataclass\n"
         "import draccus\n"
         "from lerobot.envs.configs import EnvConfig\n"
-        "cfg = draccus.parse(EnvConfig, args=['--type=jepawam_fetch', '--task=push', '--image_size=96'])\n"
+        "@dataclass\n"
+        "class Eval:\n"
+        "    env: EnvConfig\n"
+        "cfg = draccus.parse(Eval, args=['--env.type=jepawam_fetch', '--env.task=push', '--env.image_size=96']).env\n"
         "assert type(cfg).__name__ == 'JepaWamFetchEnvConfig' and cfg.features['pixels/front'].shape == (96, 96, 3)\n"
     )
     _run([sys.executable, "-c", code], tmp_path)
