@@ -1,4 +1,4 @@
-"""JEPA-WAM: a latent world action model in V-JEPA space (AAAI-27; paper in the project README).
+"""JEPA-WAM: a latent world action model in V-JEPA space (AAAI-27).
 
 One batch, top to bottom (`JepaWamModel.forward`):
 
@@ -40,7 +40,6 @@ class JepaWamModel(nn.Module):
         """Backbones load their pretrained weights here unless the whole model is about to be restored
         from a JEPA-WAM checkpoint (`from_checkpoint_dir`), which then needs no hub or V-JEPA file."""
         super().__init__()
-        self.config = config
         self.encoder = build_encoder(config.vjepa_preset)
         if from_checkpoint_dir is None and config.vjepa_checkpoint:
             load_pretrained(self.encoder, config.vjepa_checkpoint, config.vjepa_allow_pickle)
