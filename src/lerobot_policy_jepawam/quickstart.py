@@ -49,7 +49,7 @@ def _run(cmd: list[str], log: Path) -> str:
             sink.write(line)
             lines.append(line)
             if re.search(r"step:\d|pc_success|Error|error:", line):
-                print("  " + line.rstrip()[-200:], flush=True)
+                print("  " + line[max(line.find("INFO"), 0):].rstrip()[:240], flush=True)  # drop the progress bar
     if proc.returncode != 0:
         raise SystemExit(f"command failed ({proc.returncode}); see {log}:\n{''.join(lines[-40:])}")
     return "".join(lines)
