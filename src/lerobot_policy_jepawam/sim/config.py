@@ -11,7 +11,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 CAMERA_NAMES = ("front", "side")
 TASK_NAMES = ("reach", "push", "pick_place")
-STATE_DIM = 10
+STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
 
 
 @EnvConfig.register_subclass("jepawam_fetch")

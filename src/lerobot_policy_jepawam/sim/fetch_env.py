@@ -19,17 +19,19 @@ from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlace
 from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
 from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
 
+from .config import CAMERA_NAMES, STATE_DIM
+
 TASKS = {
     "reach": (MujocoFetchReachEnv, "reach the red target with the gripper"),
     "push": (MujocoFetchPushEnv, "push the black block to the red target"),
     "pick_place": (MujocoFetchPickAndPlaceEnv, "pick up the black block and place it at the red target"),
 }
-CAMERAS = {  # name: (azimuth, elevation, distance) around the table centre
+CAMERAS = {  # name: (azimuth, elevation, distance) around the table centre, in CAMERA_NAMES order
     "front": (180.0, -45.0, 0.85),
     "side": (90.0, -45.0, 0.9),
 }
+assert tuple(CAMERAS) == CAMERA_NAMES
 LOOKAT = (1.3, 0.75, 0.45)
-STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
 EPISODE_LENGTH = 50
 
 
