@@ -20,10 +20,13 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from .sim.config import split_tasks
+
 REPO_ID = "local/jepawam_fetch"
 IMAGE_SIZE = 96
 EVAL_SEED = 1000
 BIN = Path(sys.executable).parent
+QWEN_DIR, VJEPA_FILE = "qwen", "vjepa2_1_tiny.pt"  # under <output_dir>/backbones
 
 
 @dataclass
@@ -56,8 +59,8 @@ def _run(cmd: list[str], log: Path) -> str:
 
 
 def _policy_flags(backbones: Path) -> list[str]:
-    return ["--policy.type=jepa_wam", "--policy.preset=tiny", f"--policy.qwen_model={backbones / 'qwen'}",
-            f"--policy.vjepa_checkpoint={backbones / 'vjepa2_1_tiny.pt'}", "--policy.device=cpu",
+    return ["--policy.type=jepa_wam", "--policy.preset=tiny", f"--policy.qwen_model={backbones / QWEN_DIR}",
+            f"--policy.vjepa_checkpoint={backbones / VJEPA_FILE}", "--policy.device=cpu",
             "--policy.push_to_hub=false"]
 
 
@@ -67,8 +70,8 @@ def _write_untrained(out: Path, backbones: Path, data: Path, seed: int) -> Path:
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
     from lerobot.utils.random_utils import set_seed
 
-    cfg = make_policy_config("jepa_wam", preset="tiny", qwen_model=str(backbones / "qwen"),
-                             vjepa_checkpoint=str(backbones / "vjepa2_1_tiny.pt"), device="cpu", push_to_hub=False)
+    cfg = make_policy_config("jepa_wam", preset="tiny", qwen_model=str(backbones / QWEN_DIR),
+                             vjepa_checkpoint=str(backbones / VJEPA_FILE), device="cpu", push_to_hub=False)
     meta = LeRobotDatasetMetadata(REPO_ID, root=data)
     set_seed(seed)
     policy = make_policy(cfg, ds_meta=meta)
@@ -85,7 +88,7 @@ def _evaluate(name: str, checkpoint: Path, out: Path, plan: Plan) -> dict[str, f
           f"--eval.n_episodes={plan.eval_episodes}", f"--eval.batch_size={min(plan.eval_episodes, 10)}",
           "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}"], out / f"eval_{name}.log")
     info = json.loads((eval_dir / "eval_info.json").read_text())
-    return {task: info["per_group"][task]["pc_success"] for task in plan.tasks.split(",")}
+    return {task: info["per_group"][task]["pc_success"] for task in split_tasks(plan.tasks)}
 
 
 def _plot_losses(log: str, path: Path) -> None:
@@ -118,12 +121,12 @@ def run(out: Path, plan: Plan) -> dict:
 
     start = time.time()
     backbones = out / "backbones"
-    write_tiny_qwen(backbones / "qwen", corpus=[instruction for _, instruction in TASKS.values()], hidden_size=128,
+    write_tiny_qwen(backbones / QWEN_DIR, corpus=[instruction for _, instruction in TASKS.values()], hidden_size=128,
                     init_std=0.3)
-    write_tiny_vjepa(backbones / "vjepa2_1_tiny.pt", preset="vit_tiny_96", seed=plan.seed)
+    write_tiny_vjepa(backbones / VJEPA_FILE, preset="vit_tiny_96", seed=plan.seed)
 
     data = out / "data"
-    expert = record(plan.tasks.split(","), plan.num_episodes, REPO_ID, data, image_size=IMAGE_SIZE, video=False,
+    expert = record(split_tasks(plan.tasks), plan.num_episodes, REPO_ID, data, image_size=IMAGE_SIZE, video=False,
                     seed=plan.seed)
 
     train_dir = out / "train"
@@ -137,7 +140,7 @@ def run(out: Path, plan: Plan) -> dict:
 
     results = {"untrained": _evaluate("untrained", untrained, out, plan),
                "trained": _evaluate("trained", trained, out, plan)}
-    for task in plan.tasks.split(","):
+    for task in split_tasks(plan.tasks):
         videos = sorted((out / "eval_trained" / "videos").glob(f"{task}_*/*.mp4"))
         if videos:
             shutil.copy(videos[0], out / f"rollout_{task}.mp4")
@@ -145,7 +148,7 @@ def run(out: Path, plan: Plan) -> dict:
                "wall_minutes": round((time.time() - start) / 60, 1)}
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     print(f"\n{'task':<12}{'untrained':>11}{'trained':>9}   ({plan.eval_episodes} episodes each, seed {EVAL_SEED})")
-    for task in plan.tasks.split(","):
+    for task in split_tasks(plan.tasks):
         print(f"{task:<12}{results['untrained'][task]:>10.0f}%{results['trained'][task]:>8.0f}%")
     print(f"wall time {summary['wall_minutes']} min; outputs in {out}")
     return summary

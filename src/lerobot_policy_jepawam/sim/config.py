@@ -14,6 +14,11 @@ TASK_NAMES = ("reach", "push", "pick_place")
 STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
 
 
+def split_tasks(tasks: str | None) -> list[str]:
+    """`"reach, push"` -> `["reach", "push"]`: the comma lists of `--env.task`."""
+    return [t.strip() for t in (tasks or "").split(",") if t.strip()]
+
+
 @EnvConfig.register_subclass("jepawam_fetch")
 @dataclass
 class JepaWamFetchEnvConfig(EnvConfig):
@@ -38,7 +43,7 @@ class JepaWamFetchEnvConfig(EnvConfig):
 
     @property
     def task_names(self) -> list[str]:
-        return [t.strip() for t in (self.task or "").split(",") if t.strip()]
+        return split_tasks(self.task)
 
     @property
     def gym_kwargs(self) -> dict:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .config import CAMERA_NAMES, STATE_DIM, TASK_NAMES
+from .config import CAMERA_NAMES, STATE_DIM, TASK_NAMES, split_tasks
 
 
 def dataset_features(image_size: int, video: bool) -> dict:
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
-    tasks = [t.strip() for t in args.task.split(",") if t.strip()]
+    tasks = split_tasks(args.task)
     unknown = sorted(set(tasks) - set(TASK_NAMES))
     if unknown:
         parser.error(f"unknown --env.task {unknown}; choose from {TASK_NAMES}")

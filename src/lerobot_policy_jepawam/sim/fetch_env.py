@@ -86,7 +86,7 @@ class FetchLanguageEnv(gym.Env):
         return self._observation(), float(success), success, truncated, {"is_success": success, "task": self.task}
 
     def render(self) -> np.ndarray:
-        return self._render("front")
+        return self._render(["front"])["front"]
 
     def close(self):
         for renderer in self._renderers.values():
@@ -105,19 +105,22 @@ class FetchLanguageEnv(gym.Env):
             proprio = np.concatenate([obs[0:3], obs[9:11], obs[20:25]])
         else:
             proprio = obs
-        return {"pixels": {cam: self._render(cam) for cam in CAMERAS}, "agent_pos": proprio.astype(np.float64)}
+        return {"pixels": self._render(CAMERAS), "agent_pos": proprio.astype(np.float64)}
 
-    def _render(self, camera: str) -> np.ndarray:
-        self.sim._render_callback()  # moves the target marker to the goal
-        azimuth, elevation, distance = CAMERAS[camera]
-        cam = mujoco.MjvCamera()
-        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        cam.lookat[:], cam.azimuth, cam.elevation, cam.distance = LOOKAT, azimuth, elevation, distance
+    def _render(self, cameras) -> dict[str, np.ndarray]:
+        self.sim._render_callback()  # moves the target marker to the goal (one mj_forward for all views)
         renderer = self._renderers[self.current]
-        renderer.update_scene(self.sim.data, camera=cam)
-        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        return renderer.render().copy()
+        views = {}
+        for camera in cameras:
+            azimuth, elevation, distance = CAMERAS[camera]
+            cam = mujoco.MjvCamera()
+            cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+            cam.lookat[:], cam.azimuth, cam.elevation, cam.distance = LOOKAT, azimuth, elevation, distance
+            renderer.update_scene(self.sim.data, camera=cam)
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            views[camera] = renderer.render().copy()
+        return views
 
     def privileged_state(self) -> dict:
         """Ground truth the scripted experts use (never given to the policy)."""
