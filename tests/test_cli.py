@@ -6,13 +6,13 @@ import json
 import os
 import re
 import shutil
-import signal
 import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 import torch
 from conftest import CAMERAS, STATE_DIM, TASKS, tiny_overrides
@@ -25,16 +25,22 @@ SUPPORT = Path(__file__).parent / "support"
 
 def _run(cmd: list[str], cwd: Path, timeout: int = 600) -> str:
     env = os.environ | {"PYTHONPATH": str(SUPPORT), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled",
-                        "OMP_NUM_THREADS": "2"}
-    # A new session, so that a timeout takes down every process the command started (torchrun's ranks too).
-    proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    try:
-        stdout, stderr = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        stdout, stderr = proc.communicate()
-        pytest.fail(f"timed out after {timeout}s: {' '.join(cmd)}\n{stdout[-3000:]}\n{stderr[-5000:]}")
+                        "OMP_NUM_THREADS": "2", "GLOO_SOCKET_IFNAME": "lo"}
+    # Output goes to files, not pipes: a rank that outlives a kill would otherwise hold the pipe open forever.
+    out, err = cwd / f"{Path(cmd[0]).name}.stdout", cwd / f"{Path(cmd[0]).name}.stderr"
+    with out.open("w") as stdout, err.open("w") as stderr:
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=stdout, stderr=stderr, text=True)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            # torchrun starts each rank in a session of its own, so the whole tree is killed, not a group.
+            tree = psutil.Process(proc.pid)
+            for p in [*tree.children(recursive=True), tree]:
+                p.kill()
+            proc.wait()
+            pytest.fail(f"timed out after {timeout}s: {' '.join(cmd)}\n{out.read_text()[-3000:]}\n"
+                        f"{err.read_text()[-5000:]}")
+    stdout, stderr = out.read_text(), err.read_text()
     assert proc.returncode == 0, f"{' '.join(cmd)}\n--- stdout\n{stdout[-4000:]}\n--- stderr\n{stderr[-6000:]}"
     return stdout + stderr
 
@@ -181,7 +187,8 @@ def test_two_process_training_keeps_ranks_identical(tmp_path, backbones):
     data = write_dataset(tmp_path / "data")
     probe = tmp_path / "probe"
     probe.mkdir()
-    cmd = [str(BIN / "torchrun"), "--nproc_per_node=2", f"--master_port={_free_port()}",
+    cmd = [str(BIN / "torchrun"), "--nproc_per_node=2", "--master_addr=127.0.0.1",
+           f"--master_port={_free_port()}",
            str(SUPPORT / "train_with_rank_probe.py"),
            "--policy.type=jepa_wam", *_policy_flags(backbones), "--dataset.repo_id=local/jepawam_toy",
            f"--dataset.root={data}", "--batch_size=1", "--num_workers=0", "--log_freq=1", "--steps=3",
@@ -189,7 +196,7 @@ def test_two_process_training_keeps_ranks_identical(tmp_path, backbones):
     env_probe = {"JEPAWAM_PROBE_DIR": str(probe)}
     os.environ.update(env_probe)
     try:
-        log = _run(cmd, tmp_path)
+        log = _run(cmd, tmp_path, timeout=300)
     finally:
         os.environ.pop("JEPAWAM_PROBE_DIR")
     assert "2 x 1 = 2" in log or "Effective batch size" in log

@@ -13,6 +13,7 @@ from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy
 PROBE_DIR = os.environ["JEPAWAM_PROBE_DIR"]
 RANK = int(os.environ.get("RANK", "0"))
 _forward = JepaWamPolicy.forward
+_update = JepaWamPolicy.update
 _logged: list[list[str]] = []
 
 
@@ -23,6 +24,7 @@ def forward(self, batch):
 
 
 def update(self):
+    _update(self)
     digest = hashlib.sha256()
     for name, param in sorted(self.named_parameters()):
         digest.update(name.encode())
