@@ -11,11 +11,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import psutil
 import pytest
 import torch
-from conftest import CAMERAS, STATE_DIM, TASKS, tiny_overrides
+from conftest import CAMERAS, TASKS, tiny_overrides, write_dataset
 
 from lerobot_policy_jepawam.tiny import write_tiny_qwen, write_tiny_vjepa
 
@@ -64,26 +63,6 @@ def test_plugin_is_discovered_by_lerobot_without_flags(tmp_path):
         "assert get_policy_class('jepa_wam').__name__ == 'JepaWamPolicy'\n"
     )
     _run([sys.executable, "-c", code], tmp_path)
-
-
-def write_dataset(root: Path, episodes: int = 2, length: int = 12):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    features = {cam: {"dtype": "image", "shape": (48, 48, 3), "names": ["height", "width", "channels"]}
-                for cam in CAMERAS}
-    features["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": None}
-    features["action"] = {"dtype": "float32", "shape": (4,), "names": None}
-    ds = LeRobotDataset.create("local/jepawam_toy", fps=10, features=features, root=root, use_videos=False)
-    rng = np.random.default_rng(0)
-    for ep in range(episodes):
-        for _ in range(length):
-            frame = {cam: rng.integers(0, 255, (48, 48, 3), dtype=np.uint8) for cam in CAMERAS}
-            frame["observation.state"] = rng.standard_normal(STATE_DIM).astype(np.float32)
-            frame["action"] = rng.uniform(-1, 1, 4).astype(np.float32)
-            ds.add_frame(frame | {"task": TASKS[ep % 2]})
-        ds.save_episode()
-    ds.finalize()
-    return root
 
 
 def _policy_flags(backbones) -> list[str]:

@@ -5,9 +5,8 @@ import torch
 from conftest import CAMERAS, make_batch, observation
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy
+from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy, camera_frames
 from lerobot_policy_jepawam.predictor import build_prompt
-from lerobot_policy_jepawam.representation import joint_target
 from lerobot_policy_jepawam.transition_head import patch_cosine_distance
 
 
@@ -56,9 +55,9 @@ def test_transition_gradient_reaches_predictor_not_encoder(make_config):
     policy.train()
     model = policy.model
     batch = make_batch()
-    images, future = policy._images(batch)
-    q_wm, _ = model.condition(images, batch["task"])
-    patch_cosine_distance(model.transition_head(q_wm), joint_target(model.encoder, images, future)).backward()
+    z_t, target = model.encode(*camera_frames(policy.config, batch))
+    q_wm, _ = model.condition(z_t, batch["task"])
+    patch_cosine_distance(model.transition_head(q_wm), target).backward()
     lora = [p for n, p in model.predictor.llm.named_parameters() if "lora_B" in n]
     assert lora and all(p.grad is not None and p.grad.abs().sum() > 0 for p in lora)
     assert model.predictor.projector[0].weight.grad.abs().sum() > 0

@@ -122,6 +122,10 @@ class JepaWamConfig(PreTrainedConfig):
     num_timestep_buckets: int = 1000
     num_inference_steps: int = 4
 
+    # A `jepawam-cache` directory of Z_t and targets for the training dataset; unset encodes on the fly.
+    # Training only: deployment always encodes the live camera frames.
+    feature_cache: str | None = None
+
     # Training (paper appendix A.3). `dtype` sets lerobot-train's mixed precision.
     dtype: str = "bfloat16"
     optimizer_lr: float = 2e-4
@@ -166,7 +170,10 @@ class JepaWamConfig(PreTrainedConfig):
     @property
     def observation_delta_indices(self) -> list[int] | None:
         # One list covers every observation key in LeRobot 0.6.1: images and state both get a T=2 axis.
-        return [0, self.future_offset] if self.transition_loss_weight > 0 else None
+        # A feature cache already holds the targets, so the future frame is not decoded at all.
+        if self.transition_loss_weight <= 0 or self.feature_cache:
+            return None
+        return [0, self.future_offset]
 
     @property
     def action_delta_indices(self) -> list[int]:

@@ -1,13 +1,14 @@
 """JEPA-WAM: a latent world action model in V-JEPA space (AAAI-27).
 
-One batch, top to bottom (`JepaWamModel.forward`):
+One batch, top to bottom (`JepaWamModel.encode`, then `JepaWamModel.forward`):
 
     O_t ──V-JEPA image path──> Z_t ──P_vis──┐
     instruction ──Qwen tokenizer────────────┼─> Qwen2.5 + LoRA ──> Q_t^wm ──G_phi──> Ŷ ──cos──> L_wm
     64 action placeholders ─────────────────┘                  └─> C_t ──DiT flow expert──> L_act
     (O_t, O_t+δ) ──V-JEPA video path──> Y_{t,t+δ} (stop-gradient target) ─────────────────┘
 
-    L = L_act + λ_wm L_wm.  At deployment only the upper path up to the DiT runs.
+    L = L_act + λ_wm L_wm.  At deployment only the upper path up to the DiT runs. With a feature cache
+    (`feature_cache.py`) training reads Z_t and Y from disk instead of running V-JEPA.
 """
 
 import logging
@@ -25,6 +26,7 @@ from torch import Tensor, nn
 
 from .action_expert import FlowMatchingActionExpert
 from .configuration_jepawam import JepaWamConfig
+from .feature_cache import CONTENTS, FeatureCache, describe
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
 from .representation import encode_current, joint_target
 from .transition_head import TransitionHead, patch_cosine_distance
@@ -63,25 +65,51 @@ class JepaWamModel(nn.Module):
         self.encoder.eval()  # frozen: never in training mode
         return self
 
-    def condition(self, images: Tensor, tasks: list[str]) -> tuple[Tensor, Tensor]:
-        """Current views (B, V, 3, H, W) + instructions -> (Q_t^wm, C_t)."""
+    def encode(self, images: Tensor, future_images: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """Frozen V-JEPA: Z_t from the current views (B, V, 3, H, W) alone, and the joint target when the
+        future views are given, in a separate pass."""
         z_t = encode_current(self.encoder, images)
-        input_ids, prompt_mask = self.predictor.tokenize(tasks, images.device)
+        return z_t, None if future_images is None else joint_target(self.encoder, images, future_images)
+
+    def condition(self, z_t: Tensor, tasks: list[str]) -> tuple[Tensor, Tensor]:
+        """Z_t + instructions -> (Q_t^wm, C_t)."""
+        input_ids, prompt_mask = self.predictor.tokenize(tasks, z_t.device)
         return self.predictor(z_t, input_ids, prompt_mask)
 
-    def forward(self, images: Tensor, future_images: Tensor | None, state: Tensor, tasks: list[str],
-                actions: Tensor, action_is_pad: Tensor | None) -> dict[str, Tensor]:
-        q_wm, c_t = self.condition(images, tasks)
+    def forward(self, z_t: Tensor, target: Tensor | None, state: Tensor, tasks: list[str], actions: Tensor,
+                action_is_pad: Tensor | None) -> dict[str, Tensor]:
+        q_wm, c_t = self.condition(z_t, tasks)
         losses = {"action_loss": self.action_expert.loss(c_t, state, actions, action_is_pad)}
-        if future_images is not None:
-            target = joint_target(self.encoder, images, future_images)
+        if target is not None:
             losses["transition_loss"] = patch_cosine_distance(self.transition_head(q_wm), target)
         return losses
 
     @torch.no_grad()
     def sample_actions(self, images: Tensor, state: Tensor, tasks: list[str], noise: Tensor | None) -> Tensor:
-        _, c_t = self.condition(images, tasks)
+        _, c_t = self.condition(encode_current(self.encoder, images), tasks)
         return self.action_expert.sample(c_t, state, noise)
+
+
+def camera_frames(config: JepaWamConfig, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
+    """Stack `camera_keys` in order -> current (B, V, 3, H, W) and, with a time axis, future frames."""
+    current, future = [], []
+    for key in config.camera_keys:
+        if key not in batch:
+            cams = sorted(k for k in batch if k.startswith("observation.image"))
+            raise KeyError(f"camera `{key}` is missing from the batch (cameras present: {cams}); the policy "
+                           "was configured with `camera_keys` in this order — rename the input with "
+                           "`--rename_map` or retrain with other `camera_keys`.")
+        img = batch[key]
+        expected = tuple(config.input_features[key].shape)
+        if not torch.is_floating_point(img) or img.shape[-3:] != expected:
+            raise ValueError(f"`{key}` must be float images in [0, 1] shaped (..., {', '.join(map(str, expected))}) "
+                             f"(channels first), got {img.dtype} {tuple(img.shape)}")
+        if img.ndim == 5:
+            current.append(img[:, 0])
+            future.append(img[:, -1])
+        else:
+            current.append(img)
+    return torch.stack(current, 1), (torch.stack(future, 1) if future else None)
 
 
 def _warn_if_offset_exceeds_episodes(config: JepaWamConfig, dataset_meta) -> None:
@@ -114,6 +142,8 @@ class JepaWamPolicy(PreTrainedPolicy):
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         if dataset_meta is not None:
             _warn_if_offset_exceeds_episodes(config, dataset_meta)
+        self._dataset_meta = dataset_meta
+        self._feature_cache: FeatureCache | None = None  # opened on the first training batch that needs it
         self.reset()
 
     def get_optim_params(self) -> list[nn.Parameter]:
@@ -123,27 +153,6 @@ class JepaWamPolicy(PreTrainedPolicy):
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
 
     # --- batch plumbing -------------------------------------------------------------------------
-
-    def _images(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
-        """Stack `camera_keys` in order -> current (B, V, 3, H, W) and, with a time axis, future frames."""
-        current, future = [], []
-        for key in self.config.camera_keys:
-            if key not in batch:
-                cams = sorted(k for k in batch if k.startswith("observation.image"))
-                raise KeyError(f"camera `{key}` is missing from the batch (cameras present: {cams}); the policy "
-                               "was configured with `camera_keys` in this order — rename the input with "
-                               "`--rename_map` or retrain with other `camera_keys`.")
-            img = batch[key]
-            expected = tuple(self.config.input_features[key].shape)
-            if not torch.is_floating_point(img) or img.shape[-3:] != expected:
-                raise ValueError(f"`{key}` must be float images in [0, 1] shaped (..., {', '.join(map(str, expected))}) "
-                                 f"(channels first), got {img.dtype} {tuple(img.shape)}")
-            if img.ndim == 5:
-                current.append(img[:, 0])
-                future.append(img[:, -1])
-            else:
-                current.append(img)
-        return torch.stack(current, 1), (torch.stack(future, 1) if future else None)
 
     def _state(self, batch: dict[str, Tensor]) -> Tensor:
         state = batch[OBS_STATE]
@@ -182,16 +191,19 @@ class JepaWamPolicy(PreTrainedPolicy):
             return self._forward(batch)
 
     def _forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        images, future = self._images(batch)
-        if self.config.transition_loss_weight <= 0:
-            future = None
-        elif future is None:
-            raise ValueError(f"training with `transition_loss_weight` > 0 needs each camera as (B, 2, 3, H, W): "
-                             f"frames t and t+δ from `observation_delta_indices` = [0, {self.config.future_offset}]")
+        with_target = self.config.transition_loss_weight > 0
+        if self.config.feature_cache:
+            z_t, target = self._cached_features(batch, with_target)
+        else:
+            images, future = camera_frames(self.config, batch)
+            if with_target and future is None:
+                raise ValueError(f"training with `transition_loss_weight` > 0 needs each camera as (B, 2, 3, H, W): "
+                                 f"frames t and t+δ from `observation_delta_indices` = [0, {self.config.future_offset}]")
+            z_t, target = self.model.encode(images, future if with_target else None)
         actions = batch[ACTION]
         if actions.shape[-1] != self.config.action_dim:
             raise ValueError(f"`{ACTION}` has {actions.shape[-1]} dims, the policy was built for {self.config.action_dim}")
-        losses = self.model(images, future, self._state(batch), self._tasks(batch, len(images)), actions,
+        losses = self.model(z_t, target, self._state(batch), self._tasks(batch, len(z_t)), actions,
                             batch.get("action_is_pad"))
         loss = losses["action_loss"] + self.config.transition_loss_weight * losses.get("transition_loss", 0.0)
         losses = {name: value.detach() for name, value in losses.items()}
@@ -199,12 +211,26 @@ class JepaWamPolicy(PreTrainedPolicy):
         logs = {name: losses[name].item() if name in losses else 0.0 for name in ("action_loss", "transition_loss")}
         return loss, logs
 
+    def _cached_features(self, batch: dict[str, Tensor], with_target: bool) -> tuple[Tensor, Tensor | None]:
+        if "index" not in batch:
+            raise KeyError("`feature_cache` looks frames up by the dataset's global `index`, which this batch lacks: "
+                           "train on the LeRobotDataset the cache was built from, or unset `--policy.feature_cache`")
+        if self._feature_cache is None:
+            contents = CONTENTS if with_target else ("current",)
+            cache = FeatureCache(self.config.feature_cache)
+            cache.check(describe(self.model.encoder, self.config.camera_keys, self.config.future_offset, contents,
+                                 self._dataset_meta or cache.meta))
+            self._feature_cache = cache
+        device = self.rng_seed.device
+        z_t = self._feature_cache.lookup("current", batch["index"], device)
+        return z_t, self._feature_cache.lookup("target", batch["index"], device) if with_target else None
+
     # --- deployment -----------------------------------------------------------------------------
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """(B, chunk_size, action_dim) from the current frames only: no target, no transition head."""
-        images, _ = self._images(batch)
+        images, _ = camera_frames(self.config, batch)
         return self.model.sample_actions(images, self._state(batch), self._tasks(batch, len(images)), noise)
 
     @torch.no_grad()

@@ -23,6 +23,8 @@ logger = logging.getLogger(__name__)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+# Names what `preprocess` does; the feature cache records it, so a change here invalidates old caches.
+PREPROCESSING = f"bicubic antialiased resize, clamp [0, 1], ImageNet mean {IMAGENET_MEAN} std {IMAGENET_STD}"
 CHECKPOINT_ENCODER_KEYS = ("target_encoder", "ema_encoder", "encoder")
 OFFICIAL_CHECKPOINTS = {
     "vit_large": "https://dl.fbaipublicfiles.com/vjepa2/vjepa2_1_vitl_dist_vitG_384.pt",

@@ -1,0 +1,306 @@
+"""Frozen-feature cache: V-JEPA runs once over a LeRobotDataset instead of on every training step.
+
+Nothing in the encoder trains, yet on the fly it costs V image passes (Z_t) and V two-frame video passes
+(the joint target) per sample and epoch. `jepawam-cache` stores both per frame and camera, and training
+reads them back by the dataset's global frame `index` when `--policy.feature_cache=DIR` is set:
+
+    DIR/meta.json                 what the features are of (encoder weights hash, resolution, preprocessing,
+                                  δ, camera order, dataset) — a mismatch is refused, never used
+    DIR/current/00000.npy ...     Z_t per frame, (frames, V, N, D), fp16 or bf16, memory-mapped
+    DIR/target/00000.npy ...      Y_{t,t+δ} per frame, same layout
+
+Shards are written to a temporary name and renamed when complete, so an interrupted run resumes by
+skipping the shards that exist. Frames come through the policy's own preprocessor and LeRobot's
+delta-timestamp clamp, so the cached pixels are the ones training would have encoded. Image augmentation
+(`--dataset.image_transforms.enable=true`) is not reflected in cached features.
+"""
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .representation import encode_current, joint_target
+from .vjepa import PREPROCESSING, VJEPAEncoder
+
+logger = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+CONTENTS = ("current", "target")
+DTYPES = {"float16": (torch.float16, np.float16), "bfloat16": (torch.bfloat16, np.int16)}  # numpy has no bf16: bits
+
+
+def encoder_fingerprint(encoder: VJEPAEncoder) -> str:
+    """sha256 of the encoder's weights: names the features, whatever file or seed the weights came from."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(encoder.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def describe(encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int, contents: tuple[str, ...],
+             dataset_meta) -> dict:
+    """The fields a cache must agree on with the training run that reads it."""
+    spec = encoder.spec
+    return {
+        "format": FORMAT_VERSION,
+        "encoder_sha256": encoder_fingerprint(encoder),
+        "encoder": {"embed_dim": spec.embed_dim, "depth": spec.depth, "patch_size": spec.patch_size},
+        "resolution": spec.img_size,
+        "preprocessing": PREPROCESSING,
+        "future_offset": future_offset,
+        "camera_keys": list(camera_keys),
+        "contents": list(contents),
+        "dataset": {"repo_id": dataset_meta.repo_id, "total_frames": dataset_meta.total_frames,
+                    "fps": dataset_meta.fps},
+    }
+
+
+class FeatureCache:
+    """Read side: memory-mapped shards, looked up by global frame index."""
+
+    def __init__(self, directory: str | Path):
+        self.directory = Path(directory)
+        meta_file = self.directory / "meta.json"
+        if not meta_file.is_file():
+            raise FileNotFoundError(f"no feature cache at {self.directory} (missing meta.json): build it with "
+                                    "`jepawam-cache`, or unset `--policy.feature_cache` to encode on the fly")
+        self.meta = json.loads(meta_file.read_text())
+        self.shard_size = self.meta["shard_size"]
+        total = self.meta["dataset"]["total_frames"]
+        self.num_shards = -(-total // self.shard_size)
+        self._shards: dict[tuple[str, int], np.ndarray] = {}
+
+    def check(self, expected: dict) -> None:
+        """Refuse a cache made with other settings, naming every field that differs."""
+        diffs = _differences(self.meta, expected)
+        if diffs:
+            raise ValueError(f"feature cache {self.directory} does not match this run ({diffs}). Rebuild it with "
+                             "`jepawam-cache` for this policy and dataset, or unset `--policy.feature_cache`.")
+        absent = [i for i in range(self.num_shards) for c in self.meta["contents"] if not self._path(c, i).is_file()]
+        if absent:
+            raise ValueError(f"feature cache {self.directory} is incomplete ({len(absent)} shard files missing): "
+                             "run the same `jepawam-cache` command again to finish it")
+
+    def _path(self, content: str, shard: int) -> Path:
+        return self.directory / content / f"{shard:05d}.npy"
+
+    def _shard(self, content: str, shard: int) -> np.ndarray:
+        if (content, shard) not in self._shards:
+            self._shards[content, shard] = np.load(self._path(content, shard), mmap_mode="r")
+        return self._shards[content, shard]
+
+    def lookup(self, content: str, index: Tensor, device: torch.device) -> Tensor:
+        """(B,) global frame indices -> (B, V * N, D) float32 features on `device`."""
+        torch_dtype, _ = DTYPES[self.meta["dtype"]]
+        rows = [self._shard(content, int(i) // self.shard_size)[int(i) % self.shard_size] for i in index.tolist()]
+        features = torch.from_numpy(np.stack(rows)).view(torch_dtype)
+        return features.flatten(1, 2).to(device=device, dtype=torch.float32)
+
+
+def _differences(have: dict, want: dict) -> str:
+    """'' when `have` satisfies `want`; `contents` only needs to include the wanted ones."""
+    diffs = [f"{k}: cache has {have.get(k)!r}, needed {v!r}" for k, v in want.items()
+             if (not set(v) <= set(have.get(k, ())) if k == "contents" else have.get(k) != v)]
+    return "; ".join(diffs)
+
+
+def _shard_ranges(total: int, shard_size: int) -> list[tuple[int, int]]:
+    return [(lo, min(lo + shard_size, total)) for lo in range(0, total, shard_size)]
+
+
+def _save_atomic(path: Path, array: np.ndarray) -> None:
+    tmp = path.with_suffix(".tmp.npy")
+    np.save(tmp, array)
+    os.replace(tmp, path)
+
+
+@torch.no_grad()
+def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frames, *, shard_size: int = 1024,
+          dtype: str = "float16", device: str = "cpu", show_progress: bool = True) -> Path:
+    """Encode every frame of `frames` and write the shards that are not there yet.
+
+    `frames(lo, hi)` yields batches `(index, current, future)` for global frames lo..hi-1 with current and
+    future as (B, V, 3, H, W) in [0, 1] (future is None when only Z_t is cached)."""
+    from tqdm import tqdm
+
+    directory = Path(directory)
+    meta = {**description, "shard_size": shard_size, "dtype": dtype}
+    meta_file = directory / "meta.json"
+    if meta_file.is_file():
+        diffs = _differences(json.loads(meta_file.read_text()), meta)
+        if diffs:
+            raise ValueError(f"{directory} holds a cache made with other settings ({diffs}): pass another "
+                             "--cache_dir or delete it")
+    directory.mkdir(parents=True, exist_ok=True)
+    for content in description["contents"]:
+        (directory / content).mkdir(exist_ok=True)
+    meta_file.write_text(json.dumps(meta, indent=2))
+
+    total = description["dataset"]["total_frames"]
+    tokens = len(description["camera_keys"]) * encoder.spec.num_patches * encoder.embed_dim
+    bytes_needed = total * tokens * 2 * len(description["contents"])
+    free = shutil.disk_usage(directory).free
+    if bytes_needed > free:
+        raise OSError(f"the cache needs {bytes_needed / 2**30:.1f} GiB and {directory} has {free / 2**30:.1f} GiB "
+                      "free: choose another --cache_dir")
+    logger.info("Feature cache: %d frames, %.2f MiB per frame, %.1f GiB in all", total,
+                bytes_needed / total / 2**20, bytes_needed / 2**30)
+
+    torch_dtype, np_dtype = DTYPES[dtype]
+    encoder = encoder.to(device).eval()
+    todo = [(i, r) for i, r in enumerate(_shard_ranges(total, shard_size))
+            if not all((directory / c / f"{i:05d}.npy").is_file() for c in description["contents"])]
+    done = total - sum(hi - lo for _, (lo, hi) in todo)
+    views, patches = len(description["camera_keys"]), encoder.spec.num_patches
+    with tqdm(total=total, initial=done, unit="frame", disable=not show_progress, desc="V-JEPA features") as bar:
+        for shard, (lo, hi) in todo:
+            out = {c: np.empty((hi - lo, views, patches, encoder.embed_dim), dtype=np_dtype)
+                   for c in description["contents"]}
+            for index, current, future in frames(lo, hi):
+                rows = (index - lo).numpy()
+                current = current.to(device)
+                features = {}
+                if "current" in out:
+                    features["current"] = encode_current(encoder, current)
+                if "target" in out:
+                    features["target"] = joint_target(encoder, current, future.to(device))
+                for content, value in features.items():
+                    value = value.reshape(len(rows), views, patches, -1).to("cpu", torch_dtype)
+                    out[content][rows] = value.view(torch.int16).numpy() if dtype == "bfloat16" else value.numpy()
+                bar.update(len(rows))
+            for content, array in out.items():
+                _save_atomic(directory / content / f"{shard:05d}.npy", array)
+    return directory
+
+
+# --- `jepawam-cache` ------------------------------------------------------------------------------------
+
+
+def _encoder_for(policy_cfg) -> VJEPAEncoder:
+    """The exact frozen encoder the policy trains with: from its checkpoint, or its configured V-JEPA file."""
+    from .vjepa import build_encoder, load_pretrained
+
+    encoder = build_encoder(policy_cfg.vjepa_preset)
+    if policy_cfg.pretrained_path:
+        from safetensors import safe_open
+
+        path = Path(policy_cfg.pretrained_path)
+        if path.is_dir():
+            model_file = path / "model.safetensors"
+        else:
+            from huggingface_hub import hf_hub_download
+
+            model_file = hf_hub_download(str(policy_cfg.pretrained_path), "model.safetensors")
+        prefix = "model.encoder."
+        with safe_open(str(model_file), framework="pt") as f:
+            state = {k[len(prefix):]: f.get_tensor(k) for k in f.keys() if k.startswith(prefix)}
+        encoder.load_state_dict(state, strict=True)
+    elif policy_cfg.vjepa_checkpoint:
+        load_pretrained(encoder, policy_cfg.vjepa_checkpoint, policy_cfg.vjepa_allow_pickle)
+    else:
+        raise ValueError("`--policy.vjepa_checkpoint` is unset: a random encoder is drawn anew by every policy, so "
+                         "features cached from one could never be used. Pass the V-JEPA checkpoint or `--policy.path`.")
+    return encoder
+
+
+def _frame_batches(dataset, preprocessor, policy_cfg, batch_size: int, num_workers: int):
+    """frames(lo, hi) for `build`: LeRobot's loader and clamp, then the policy's own preprocessor."""
+    from torch.utils.data import DataLoader, Subset
+
+    from .modeling_jepawam import camera_frames
+
+    def frames(lo: int, hi: int):
+        loader = DataLoader(Subset(dataset, range(lo, hi)), batch_size=batch_size, num_workers=num_workers)
+        for batch in loader:
+            for key in policy_cfg.camera_keys:
+                if batch[key].dtype == torch.uint8:  # as lerobot-train converts them
+                    batch[key] = batch[key].to(torch.float32) / 255.0
+            index = batch["index"].clone()
+            current, future = camera_frames(policy_cfg, preprocessor(batch))
+            yield index, current, future
+
+    return frames
+
+
+def _parse_and_run():
+    from dataclasses import dataclass
+
+    from lerobot.configs import parser
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.configs.policies import PreTrainedConfig
+
+    @dataclass
+    class CacheConfig:
+        dataset: DatasetConfig
+        cache_dir: Path
+        policy: PreTrainedConfig | None = None
+        dtype: str = "float16"  # or bfloat16
+        shard_size: int = 1024  # frames per file
+        batch_size: int = 16
+        num_workers: int = 2
+        device: str | None = None  # default: the policy's device
+
+        def __post_init__(self):
+            policy_path = parser.get_path_arg("policy")
+            if policy_path:
+                overrides = parser.get_cli_overrides("policy") or []
+                self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=overrides)
+                self.policy.pretrained_path = Path(policy_path)
+            if self.policy is None or self.policy.type != "jepa_wam":
+                raise ValueError("pass `--policy.path=CHECKPOINT` or `--policy.type=jepa_wam` with the flags "
+                                 "the training run will use (camera keys, V-JEPA preset and checkpoint, δ)")
+            if self.dtype not in DTYPES:
+                raise ValueError(f"`--dtype` must be one of {sorted(DTYPES)}, got {self.dtype!r}")
+
+        @classmethod
+        def __get_path_fields__(cls) -> list[str]:
+            return ["policy"]
+
+    @parser.wrap()
+    def cache(cfg: CacheConfig) -> None:
+        from lerobot.configs.types import FeatureType
+        from lerobot.utils.feature_utils import dataset_to_policy_features
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+        from lerobot.policies.factory import make_pre_post_processors
+        from lerobot.utils.utils import init_logging
+
+        init_logging()
+        policy_cfg = cfg.policy
+        meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
+        if not policy_cfg.input_features:
+            features = dataset_to_policy_features(meta.features)
+            policy_cfg.output_features = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
+            policy_cfg.input_features = {k: f for k, f in features.items() if k not in policy_cfg.output_features}
+        policy_cfg.validate_features()
+        contents = CONTENTS if policy_cfg.transition_loss_weight > 0 else ("current",)
+        delta = {key: [0, policy_cfg.future_offset / meta.fps] if "target" in contents else [0]
+                 for key in policy_cfg.camera_keys}
+        dataset = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision,
+                                 delta_timestamps=delta, video_backend=cfg.dataset.video_backend, return_uint8=True)
+        device = policy_cfg.device = cfg.device or policy_cfg.device or "cpu"
+        preprocessor, _ = make_pre_post_processors(
+            policy_cfg, pretrained_path=policy_cfg.pretrained_path, dataset_stats=meta.stats,
+            preprocessor_overrides={"device_processor": {"device": device}})
+        encoder = _encoder_for(policy_cfg)
+        description = describe(encoder, policy_cfg.camera_keys, policy_cfg.future_offset, contents, meta)
+        frames = _frame_batches(dataset, preprocessor, policy_cfg, cfg.batch_size, cfg.num_workers)
+        build(cfg.cache_dir, description, encoder, frames, shard_size=cfg.shard_size, dtype=cfg.dtype,
+              device=device)
+        print(f"feature cache ready: {cfg.cache_dir}; train with --policy.feature_cache={cfg.cache_dir}")
+
+    cache()
+
+
+def main() -> None:
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
+    _parse_and_run()

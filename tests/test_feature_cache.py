@@ -1,0 +1,150 @@
+"""The frozen-feature cache: what training reads from it equals what it would have encoded, a cache made
+with other settings is refused, and an interrupted build resumes where it stopped."""
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import CAMERAS, tiny_overrides, write_dataset
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
+from lerobot_policy_jepawam.feature_cache import FeatureCache, _frame_batches, build, describe
+from lerobot_policy_jepawam.modeling_jepawam import camera_frames
+from lerobot_policy_jepawam.representation import encode_current, joint_target
+
+REPO = "local/jepawam_toy"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("cache_test") / "data", episodes=2, length=10)
+
+
+def _config(backbones, **overrides) -> JepaWamConfig:
+    return JepaWamConfig(**tiny_overrides(backbones) | dict(camera_keys=list(CAMERAS), device="cpu") | overrides)
+
+
+def _setup(config, data):
+    meta = LeRobotDataset(REPO, root=data).meta
+    torch.manual_seed(0)
+    policy = make_policy(config, ds_meta=meta)
+    pre, _ = make_pre_post_processors(config, dataset_stats=meta.stats)
+    return policy, pre, meta
+
+
+def _build(cache_dir, policy, pre, meta, data, dtype="float16", shard_size=8, frames=None):
+    config = policy.config
+    delta = {key: [0, config.future_offset / meta.fps] for key in config.camera_keys}
+    dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta, return_uint8=True)
+    frames = frames or _frame_batches(dataset, pre, config, batch_size=4, num_workers=0)
+    description = describe(policy.model.encoder, config.camera_keys, config.future_offset, ("current", "target"),
+                           meta)
+    return build(cache_dir, description, policy.model.encoder, frames, shard_size=shard_size, dtype=dtype,
+                 show_progress=False)
+
+
+def _training_batch(config, meta, data, indices):
+    dataset = LeRobotDataset(REPO, root=data, delta_timestamps=resolve_delta_timestamps(config, meta))
+    return torch.utils.data.default_collate([dataset[i] for i in indices])
+
+
+@pytest.mark.parametrize("dtype", ["float16", "bfloat16"])
+def test_cached_features_and_losses_match_on_the_fly(backbones, data, tmp_path, dtype):
+    policy, pre, meta = _setup(_config(backbones), data)
+    _build(tmp_path / "cache", policy, pre, meta, data, dtype=dtype)
+    indices = [0, 7, 9, 12, 19]  # across shards, and frames whose t+δ is clamped at the episode's end
+    live = pre(_training_batch(policy.config, meta, data, indices))
+    images, future = camera_frames(policy.config, live)
+    cache = FeatureCache(tmp_path / "cache")
+    tol = dict(rtol=1e-2, atol=1e-2) if dtype == "float16" else dict(rtol=4e-2, atol=4e-2)
+    assert torch.allclose(cache.lookup("current", live["index"], "cpu"), encode_current(policy.model.encoder, images),
+                          **tol)
+    assert torch.allclose(cache.lookup("target", live["index"], "cpu"),
+                          joint_target(policy.model.encoder, images, future), **tol)
+
+    cached_cfg = _config(backbones, feature_cache=str(tmp_path / "cache"))
+    assert cached_cfg.observation_delta_indices is None  # the future frame is not decoded any more
+    cached_policy, cached_pre, _ = _setup(cached_cfg, data)
+    cached_policy.load_state_dict(policy.state_dict())
+    cached = cached_pre(_training_batch(cached_cfg, meta, data, indices))
+    policy.train(), cached_policy.train()
+    _, live_logs = policy.forward(live)
+    _, cached_logs = cached_policy.forward(cached)
+    for name in ("action_loss", "transition_loss"):
+        assert cached_logs[name] == pytest.approx(live_logs[name], rel=tol["rtol"])
+
+
+def test_a_cache_made_with_other_settings_is_refused(backbones, data, tmp_path):
+    policy, pre, meta = _setup(_config(backbones), data)
+    _build(tmp_path / "cache", policy, pre, meta, data)
+    batch = pre(_training_batch(_config(backbones, feature_cache="x"), meta, data, [0, 1]))
+
+    other_offset, _, _ = _setup(_config(backbones, future_offset=5, feature_cache=str(tmp_path / "cache")), data)
+    with pytest.raises(ValueError, match="future_offset: cache has 3, needed 5"):
+        other_offset.forward(batch)
+
+    other_weights, _, _ = _setup(_config(backbones, feature_cache=str(tmp_path / "cache")), data)
+    with torch.no_grad():
+        other_weights.model.encoder.patch_embed.proj.weight.add_(1e-3)
+    with pytest.raises(ValueError, match="encoder_sha256"):
+        other_weights.forward(batch)
+
+    unknown, _, _ = _setup(_config(backbones, feature_cache=str(tmp_path / "missing")), data)
+    with pytest.raises(FileNotFoundError, match="jepawam-cache"):
+        unknown.forward(batch)
+
+
+def test_an_interrupted_build_resumes_without_redoing_finished_shards(backbones, data, tmp_path):
+    policy, pre, meta = _setup(_config(backbones), data)
+    _build(tmp_path / "whole", policy, pre, meta, data)
+
+    delta = {key: [0, policy.config.future_offset / meta.fps] for key in policy.config.camera_keys}
+    dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta, return_uint8=True)
+    frames = _frame_batches(dataset, pre, policy.config, batch_size=4, num_workers=0)
+    calls = []
+
+    def interrupted(lo, hi):
+        calls.append(lo)
+        if lo >= 8:
+            raise KeyboardInterrupt
+        yield from frames(lo, hi)
+
+    with pytest.raises(KeyboardInterrupt):
+        _build(tmp_path / "cache", policy, pre, meta, data, frames=interrupted)
+    first = tmp_path / "cache" / "current" / "00000.npy"
+    assert first.is_file() and not (tmp_path / "cache" / "current" / "00001.npy").exists()
+    with pytest.raises(ValueError, match="incomplete"):
+        FeatureCache(tmp_path / "cache").check({})
+    stamp = first.stat().st_mtime_ns
+
+    calls.clear()
+    _build(tmp_path / "cache", policy, pre, meta, data, frames=lambda lo, hi: (calls.append(lo), frames(lo, hi))[1])
+    assert calls == [8, 16] and first.stat().st_mtime_ns == stamp
+    for content in ("current", "target"):
+        for shard in range(3):
+            name = f"{content}/{shard:05d}.npy"
+            assert np.array_equal(np.load(tmp_path / "cache" / name), np.load(tmp_path / "whole" / name))
+    meta_file = json.loads((tmp_path / "cache" / "meta.json").read_text())
+    assert meta_file["dataset"]["total_frames"] == 20 and meta_file["camera_keys"] == policy.config.camera_keys
+
+
+@pytest.mark.slow
+def test_cache_cli_then_lerobot_train_reads_it(backbones, data, tmp_path):
+    from test_cli import BIN, _policy_flags, _run
+
+    cache = tmp_path / "cache"
+    log = _run([str(BIN / "jepawam-cache"), f"--dataset.repo_id={REPO}", f"--dataset.root={data}",
+                "--policy.type=jepa_wam", *_policy_flags(backbones), f"--cache_dir={cache}", "--num_workers=0"],
+               tmp_path)
+    assert "feature cache ready" in log and FeatureCache(cache).meta["contents"] == ["current", "target"]
+    log = _run([str(BIN / "lerobot-train"), "--policy.type=jepa_wam", *_policy_flags(backbones),
+                f"--policy.feature_cache={cache}", f"--dataset.repo_id={REPO}", f"--dataset.root={data}",
+                "--batch_size=2", "--num_workers=0", "--log_freq=1", "--steps=2", "--save_checkpoint=false",
+                "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}"], tmp_path)
+    assert min(float(x) for x in re.findall(r"transition_loss:([0-9.]+)", log)) > 0
