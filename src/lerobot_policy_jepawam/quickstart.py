@@ -1,6 +1,7 @@
 """`jepawam-quickstart`: the project's main job on a bare CPU machine, with LeRobot's own CLIs.
 
-    scripted demos (jepawam-demos) -> lerobot-train --policy.type=jepa_wam -> lerobot-eval
+    scripted demos (jepawam-demos) -> V-JEPA features (jepawam-cache) -> lerobot-train --policy.type=jepa_wam
+    -> lerobot-eval
 
 on the embedded Fetch language tasks, and the same evaluation of the same policy before training, on the
 same seeds. No hub, no GPU: the backbones are tiny random stand-ins written in the official formats
@@ -51,7 +52,7 @@ def _run(cmd: list[str], log: Path) -> str:
         for line in proc.stdout:
             sink.write(line)
             lines.append(line)
-            if re.search(r"step:\d|pc_success|Error|error:", line):
+            if re.search(r"step:\d|pc_success|Feature cache|Error|error:", line):
                 print("  " + line[max(line.find("INFO"), 0):].rstrip()[:240], flush=True)  # drop the progress bar
     if proc.returncode != 0:
         raise SystemExit(f"command failed ({proc.returncode}); see {log}:\n{''.join(lines[-40:])}")
@@ -129,9 +130,15 @@ def run(out: Path, plan: Plan) -> dict:
     expert = record(split_tasks(plan.tasks), plan.num_episodes, REPO_ID, data, image_size=IMAGE_SIZE, video=False,
                     seed=plan.seed)
 
+    # The frozen encoder runs once per frame here instead of twice per sample on every training step.
+    features = out / "features"
+    dataset_flags = [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={data}"]
+    _run([str(BIN / "jepawam-cache"), *_policy_flags(backbones), *dataset_flags, f"--cache_dir={features}",
+          "--batch_size=64", "--num_workers=1"], out / "cache.log")
+
     train_dir = out / "train"
-    log = _run([str(BIN / "lerobot-train"), *_policy_flags(backbones), f"--dataset.repo_id={REPO_ID}",
-                f"--dataset.root={data}", f"--steps={plan.steps}", f"--batch_size={plan.batch_size}",
+    log = _run([str(BIN / "lerobot-train"), *_policy_flags(backbones), *dataset_flags,
+                f"--policy.feature_cache={features}", f"--steps={plan.steps}", f"--batch_size={plan.batch_size}",
                 f"--save_freq={plan.steps}", f"--log_freq={max(1, min(25, plan.steps))}", "--num_workers=1",
                 f"--seed={plan.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
     _plot_losses(log, out / "training_loss.png")
