@@ -3,15 +3,18 @@
 Machines without hub access (CI, the CPU quickstart) cannot fetch Qwen2.5 or the V-JEPA 2.1 `.pt`.
 These writers produce a local Qwen directory (`config.json`, `model.safetensors`, Qwen2 BPE tokenizer)
 and a V-JEPA checkpoint with the official key layout, so the real loading code runs unchanged on them.
+For pi05, `tiny_pi05()` builds LeRobot's own model classes at toy sizes and `write_tiny_paligemma_tokenizer`
+stands in for the gated PaliGemma tokenizer.
 """
 
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
-from tokenizers import Tokenizer, models, pre_tokenizers, trainers
-from transformers import Qwen2Config, Qwen2Model, Qwen2Tokenizer
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+from transformers import PaliGemmaConfig, PreTrainedTokenizerFast, Qwen2Config, Qwen2Model, Qwen2Tokenizer
 
 from .predictor import SYSTEM_PROMPT, build_prompt
 from .vjepa import VJEPA_PRESETS, VJEPAEncoder
@@ -60,3 +63,55 @@ def write_tiny_vjepa(path: str | Path, preset: str = "vit_tiny", key: str = "ema
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save({key: state, "epoch": 1, "predictor": {}}, path)
     return path
+
+
+TINY_SIGLIP = dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, patch_size=16)
+
+
+@contextmanager
+def tiny_pi05() -> Iterator[None]:
+    """Within the block, LeRobot's `PI05Pytorch` (and subclasses) build at toy size: Gemma widths 64 (VLM) and
+    32 (expert), 2 layers, and a 1-layer SigLIP with 16 px patches.
+
+    pi05 hard-codes the Gemma variants, 8 attention heads (in `compute_layer_complete`), the 257k vocabulary
+    and a 2048-wide image projector, so the variants are swapped for toy ones with 8 heads and the projector
+    is rebuilt to the toy width; everything else is pi05's unchanged code."""
+    from lerobot.policies.pi05 import modeling_pi05
+
+    vlm = modeling_pi05.GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16)
+    expert = modeling_pi05.GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=8, num_kv_heads=1, head_dim=16)
+    original_model = modeling_pi05.PaliGemmaWithExpertModel
+    original_config, original_mapping = modeling_pi05.get_gemma_config, modeling_pi05.CONFIG_MAPPING
+
+    def build(*args, **kwargs):
+        model = original_model(*args, **kwargs)
+        model.paligemma.model.multi_modal_projector.linear = torch.nn.Linear(TINY_SIGLIP["hidden_size"], vlm.width)
+        return model
+
+    mapping = dict(original_mapping) | {"paligemma": lambda: PaliGemmaConfig(vision_config=dict(TINY_SIGLIP))}
+    modeling_pi05.get_gemma_config = lambda variant: {"gemma_2b": vlm, "gemma_300m": expert}[variant]
+    modeling_pi05.CONFIG_MAPPING = mapping
+    modeling_pi05.PaliGemmaWithExpertModel = build
+    try:
+        yield
+    finally:
+        modeling_pi05.get_gemma_config, modeling_pi05.CONFIG_MAPPING = original_config, original_mapping
+        modeling_pi05.PaliGemmaWithExpertModel = original_model
+
+
+def write_tiny_paligemma_tokenizer(directory: str | Path, corpus: Iterable[str] = (), vocab_size: int = 512) -> Path:
+    """A byte-level BPE tokenizer with PaliGemma's special tokens, for pi05's `TokenizerProcessorStep`
+    where `google/paligemma-3b-pt-224` (gated) cannot be downloaded. Its ids stay far below pi05's vocabulary."""
+    specials = ["<pad>", "<eos>", "<bos>", "<unk>"]
+    texts = [f"Task: {t}, State: " + " ".join(map(str, range(256))) + ";\nAction: " for t in corpus]
+    bpe = Tokenizer(models.BPE(unk_token="<unk>"))
+    bpe.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    bpe.train_from_iterator(texts or ["Task: , State: ;\nAction: "], trainers.BpeTrainer(
+        vocab_size=vocab_size, special_tokens=specials, show_progress=False,
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+    ))
+    bpe.decoder = decoders.ByteLevel()
+    tokenizer = PreTrainedTokenizerFast(tokenizer_object=bpe, pad_token="<pad>", eos_token="<eos>",
+                                        bos_token="<bos>", unk_token="<unk>")
+    tokenizer.save_pretrained(directory)
+    return Path(directory)
