@@ -1,8 +1,14 @@
 """JEPA-WAM as a LeRobot policy plugin. LeRobot imports this package on every CLI call (its name
-starts with `lerobot_policy_`), so it only registers the configs: the policy `jepa_wam` and the env
-`jepawam_fetch`. Model and simulator code load on demand."""
+starts with `lerobot_policy_`), so it only registers the configs: the policies `jepa_wam` and `pi05_jepa`
+and the env `jepawam_fetch`. Model and simulator code load on demand.
+
+The pi05_jepa processor module is imported too: its registered step must be known before a saved
+pipeline (lerobot-eval, resume) is loaded, and it costs nothing more than the pi05 modules that
+`lerobot.policies` imports anyway."""
 
 from .configuration_jepawam import JepaWamConfig
+from .configuration_pi05jepa import PI05JepaConfig
+from .processor_pi05jepa import Pi05JepaSplitFutureFrameStep
 from .sim.config import JepaWamFetchEnvConfig
 
-__all__ = ["JepaWamConfig", "JepaWamFetchEnvConfig"]
+__all__ = ["JepaWamConfig", "JepaWamFetchEnvConfig", "PI05JepaConfig", "Pi05JepaSplitFutureFrameStep"]
