@@ -4,11 +4,13 @@ Language tokens are fed directly (the PaliGemma tokenizer is gated); the CLI tes
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.factory import make_pre_post_processors
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
@@ -16,7 +18,11 @@ from safetensors.torch import load_file, save_file
 
 from lerobot_policy_jepawam.configuration_pi05jepa import PI05JepaConfig
 from lerobot_policy_jepawam.modeling_pi05jepa import NEW_KEY_PREFIXES, PI05JepaPolicy
-from lerobot_policy_jepawam.processor_pi05jepa import future_key, make_pi05_jepa_pre_post_processors
+from lerobot_policy_jepawam.processor_pi05jepa import (
+    future_key,
+    make_pi05_jepa_pre_post_processors,
+    write_pi05_jepa_processors,
+)
 from lerobot_policy_jepawam.tiny import tiny_pi05, write_tiny_paligemma_tokenizer, write_tiny_vjepa
 
 CAMERAS = ["observation.images.front", "observation.images.wrist"]
@@ -268,11 +274,7 @@ def test_processor_hands_pi05_frame_t_and_keeps_t_plus_delta_aside(tmp_path):
     stats = {OBS_STATE: {"q01": -torch.ones(STATE_DIM), "q99": torch.ones(STATE_DIM)},
              ACTION: {"q01": -torch.ones(ACTION_DIM), "q99": torch.ones(ACTION_DIM)}}
     pre, _ = make_pi05_jepa_pre_post_processors(config, dataset_stats=stats)
-    g = torch.Generator().manual_seed(0)
-    sample = {cam: torch.rand(2, 2, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g) for cam in CAMERAS}
-    sample[OBS_STATE] = torch.rand(2, 2, STATE_DIM, generator=g) * 2 - 1
-    sample[ACTION] = torch.zeros(2, CHUNK, ACTION_DIM)
-    sample["task"] = ["pick up the block", "pick up the block"]
+    sample = _two_frame_sample()
     out = pre(dict(sample))
     frame_t = pre({**{k: v[:, 0] for k, v in sample.items() if k.startswith("observation")},
                    ACTION: sample[ACTION], "task": sample["task"]})
@@ -281,6 +283,35 @@ def test_processor_hands_pi05_frame_t_and_keeps_t_plus_delta_aside(tmp_path):
     assert torch.equal(out[future_key(CAMERAS[0])], sample[CAMERAS[0]][:, 1])
     assert future_key(CAMERAS[1]) not in out  # only the target camera (the first, by default)
     assert future_key(CAMERAS[0]) not in frame_t  # at deployment there is no t+δ frame
+
+
+def _two_frame_sample(seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    sample = {cam: torch.rand(2, 2, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g) for cam in CAMERAS}
+    sample[OBS_STATE] = torch.rand(2, 2, STATE_DIM, generator=g) * 2 - 1
+    sample[ACTION] = torch.zeros(2, CHUNK, ACTION_DIM)
+    sample["task"] = ["pick up the block", "pick up the block"]
+    return sample
+
+
+def test_fine_tuning_from_a_local_pi05_copy_gets_the_pi05_jepa_processors(tmp_path, pi05_checkpoint):
+    """What lerobot-train does with `--policy.type=pi05_jepa --policy.pretrained_path=<pi05 copy>`: weights and
+    processors both come from that directory, the stats from the dataset."""
+    base = Path(shutil.copytree(pi05_checkpoint, tmp_path / "pi05_base"))
+    tokenizer = write_tiny_paligemma_tokenizer(tmp_path / "tok", corpus=["pick up the block"])
+    config = jepa_config(tokenizer_name=str(tokenizer), tokenizer_max_length=64, pretrained_path=str(base))
+    write_pi05_jepa_processors(base, config)
+    policy = PI05JepaPolicy.from_pretrained(base, config=config)
+    stats = {OBS_STATE: {"q01": -torch.ones(STATE_DIM), "q99": torch.ones(STATE_DIM)},
+             ACTION: {"q01": -torch.ones(ACTION_DIM), "q99": torch.ones(ACTION_DIM)}}
+    features = {**config.input_features, **config.output_features}
+    pre, _ = make_pre_post_processors(config, pretrained_path=str(base), preprocessor_overrides={
+        "device_processor": {"device": "cpu"}, "rename_observations_processor": {"rename_map": {}},
+        "normalizer_processor": {"features": features, "norm_map": config.normalization_mapping, "stats": stats}})
+    batch = pre(_two_frame_sample())
+    assert all(future_key(cam) in batch for cam in CAMERAS) and batch[OBS_STATE].shape == (2, STATE_DIM)
+    _, logs = policy.train().forward(batch)
+    assert logs["wm_loss"] > 0
 
 
 def test_a_batch_that_skipped_the_pi05_jepa_processor_fails_clearly(policies):
