@@ -3,9 +3,11 @@
 Language tokens are fed directly (the PaliGemma tokenizer is gated); the CLI test writes a tiny one."""
 
 import json
+import logging
 import re
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -139,7 +141,7 @@ def test_wm_gradient_reaches_the_vlm_and_not_the_action_expert(policies):
 
 
 def test_future_tokens_attention_and_positions_token_by_token(policies):
-    pi05, jepa = policies
+    _, jepa = policies
     batch = make_batch()
     with torch.no_grad():
         prefix_pad, prefix_att = jepa.model.embed_prefix(*model_inputs(jepa, batch))[1:]
@@ -188,6 +190,19 @@ def test_inference_runs_neither_future_tokens_nor_head_nor_teacher():
     policy.train()
     policy.forward(batch)
     assert calls == ["head"] and len(policy._teacher) == 1
+
+
+def test_an_offset_longer_than_every_episode_is_warned_about(caplog):
+    episodes = SimpleNamespace(episodes={"length": [12, 20]})
+    with caplog.at_level(logging.WARNING):
+        PI05JepaPolicy(jepa_config(future_offset=20), dataset_meta=episodes)
+    assert "`future_offset` δ=20 is not shorter than any episode" in caplog.text
+
+
+def test_peft_is_refused_because_lora_on_the_expert_would_leave_l_wm_idle(policies):
+    _, jepa = policies
+    with pytest.raises(ValueError, match="does not support `--peft"):
+        jepa._validate_peft_config(None)
 
 
 # --- λ warmup, checkpoints, strict loading ----------------------------------------------------------------

@@ -141,11 +141,23 @@ class PI05JepaPytorch(PI05Pytorch):
         return F.mse_loss(u_t, v_t, reduction="none"), self.spatial_head(future_out)
 
 
+def _warn_if_offset_exceeds_episodes(future_offset: int, dataset_meta) -> None:
+    episodes = getattr(dataset_meta, "episodes", None)
+    if episodes is None or len(episodes) == 0:
+        return
+    longest = max(episodes["length"])
+    if future_offset >= longest:
+        logger.warning(
+            "`future_offset` δ=%d is not shorter than any episode (longest: %d frames): LeRobot clamps t+δ to "
+            "each episode's last frame, so every target pairs O_t with the final frame. Lower "
+            "`--policy.future_offset` if that is not intended.", future_offset, longest)
+
+
 class PI05JepaPolicy(PI05Policy):
     config_class = PI05JepaConfig
     name = "pi05_jepa"
 
-    def __init__(self, config: PI05JepaConfig, **kwargs):
+    def __init__(self, config: PI05JepaConfig, dataset_meta=None, **kwargs):
         # PI05Policy.__init__ less its hard-coded `PI05Pytorch`, so the model is built once.
         require_package("transformers", extra="pi")
         PreTrainedPolicy.__init__(self, config)
@@ -158,9 +170,13 @@ class PI05JepaPolicy(PI05Policy):
         # Optimizer steps taken, saved with the weights, so λ's warmup resumes where it stopped.
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         # The ViT-g teacher lives in a tuple, which nn.Module does not register: it never enters the state
-        # dict, the optimizer or `.to()`. It is built on the first training step, so deployment never loads it.
+        # dict, the optimizer or `.to()`. Only training builds it: up front when a dataset is given (lerobot-train),
+        # so a bad checkpoint path fails before the first step, else at the first `forward`.
         self._teacher: tuple[VJEPAEncoder, ...] = ()
         self.to(config.device)
+        if dataset_meta is not None:
+            _warn_if_offset_exceeds_episodes(config.future_offset, dataset_meta)
+            self.teacher(torch.device(config.device))
         self.reset()
 
     # --- training -------------------------------------------------------------------------------
@@ -235,6 +251,12 @@ class PI05JepaPolicy(PI05Policy):
         if reduction == "none":
             return per_sample, loss_dict
         return per_sample.mean(), loss_dict
+
+    def _validate_peft_config(self, peft_config) -> None:
+        # pi05's default LoRA targets only the action expert, which L_wm never reaches, and PEFT freezes the
+        # future tokens: the world-model loss would train nothing but the head.
+        raise ValueError("pi05_jepa does not support `--peft.*` yet: drop the PEFT flags and fine-tune fully "
+                         "(as the authors did), or use `--policy.type=pi05` for LoRA.")
 
     # --- checkpoints ----------------------------------------------------------------------------
 
