@@ -19,7 +19,12 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from safetensors.torch import load_file, save_file
 
 from lerobot_policy_jepawam.configuration_pi05jepa import PI05JepaConfig
-from lerobot_policy_jepawam.modeling_pi05jepa import NEW_KEY_PREFIXES, PI05JepaPolicy
+from lerobot_policy_jepawam.modeling_pi05jepa import (
+    NEW_KEY_PREFIXES,
+    PI05JepaPolicy,
+    PI05JepaPytorch,
+    SpatialTargetHead,
+)
 from lerobot_policy_jepawam.processor_pi05jepa import (
     future_key,
     make_pi05_jepa_pre_post_processors,
@@ -135,6 +140,41 @@ def test_wm_gradient_reaches_the_vlm_and_not_the_action_expert(policies):
                    *model.time_mlp_out.parameters()]
     assert all(p.grad is None or p.grad.abs().max() == 0 for p in expert_side)
     jepa.zero_grad(set_to_none=True)
+
+
+# --- sizes and the spatial read-out ------------------------------------------------------------------------
+
+
+def test_full_size_follows_the_paper_on_the_meta_device():
+    config = PI05JepaConfig(device="cpu", input_features={
+        "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),
+        "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),
+        OBS_STATE: PolicyFeature(FeatureType.STATE, (8,))},
+        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (7,))})
+    config.validate_features()
+    assert (config.future_offset, config.wm_loss_weight, config.wm_warmup_steps) == (31, 0.1, 1000)
+    assert config.target_cameras == ["observation.images.image"]  # the primary camera only, as the authors
+    assert config.tokenizer_name == "google/paligemma-3b-pt-224"
+    with torch.device("meta"):
+        model = PI05JepaPytorch(config)
+        prediction = model.spatial_head(torch.empty(2, 64, 2048))
+    assert model.future_tokens.shape == (64, 2048)
+    assert model.spatial_head.fc1.weight.shape == (2048, 2048) and model.spatial_head.fc2.weight.shape == (1408, 2048)
+    assert prediction.shape == (2, 24 * 24, 1408)  # ViT-g/16 @384: a 24x24 grid of 1408-d patches
+
+
+def test_spatial_head_lays_out_patches_and_cameras_as_the_target():
+    """With the MLP made the identity, target patch (3i+1, 3j+1) of camera v is future token (i, j)'s v-th slice:
+    row-major patches, cameras one after the other, as `representation.joint_target` orders them."""
+    dim, cameras = 5, 2
+    head = SpatialTargetHead(cameras * dim, dim, cameras, grid=8, target_grid=24)
+    head.norm = head.fc1 = head.act = head.fc2 = torch.nn.Identity()
+    tokens = torch.randn(1, 64, cameras * dim)
+    out = head(tokens)
+    for v in range(cameras):
+        for i, j in [(0, 0), (2, 5), (7, 7)]:
+            patch = v * 24 * 24 + (3 * i + 1) * 24 + (3 * j + 1)
+            assert torch.allclose(out[0, patch], tokens[0, i * 8 + j, v * dim:(v + 1) * dim], atol=1e-6)
 
 
 # --- attention masks and positions, token by token ---------------------------------------------------------
