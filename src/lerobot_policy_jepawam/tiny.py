@@ -88,7 +88,8 @@ def tiny_pi05() -> Iterator[None]:
         model.paligemma.model.multi_modal_projector.linear = torch.nn.Linear(TINY_SIGLIP["hidden_size"], vlm.width)
         return model
 
-    mapping = dict(original_mapping) | {"paligemma": lambda: PaliGemmaConfig(vision_config=dict(TINY_SIGLIP))}
+    # The two configs `PaliGemmaWithExpertModel` looks up (copying transformers' lazy mapping would import all 500).
+    mapping = {"paligemma": lambda: PaliGemmaConfig(vision_config=dict(TINY_SIGLIP)), "gemma": original_mapping["gemma"]}
     modeling_pi05.get_gemma_config = lambda variant: {"gemma_2b": vlm, "gemma_300m": expert}[variant]
     modeling_pi05.CONFIG_MAPPING = mapping
     modeling_pi05.PaliGemmaWithExpertModel = build
