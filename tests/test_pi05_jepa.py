@@ -300,8 +300,8 @@ def test_pi05_checkpoint_loads_every_pi05_weight_and_initialises_only_new_ones(p
     assert 0.01 < policy.model.future_tokens.std().item() < 0.03  # fresh N(0, 0.02²)
 
 
-@pytest.mark.parametrize("change", ["extra", "missing", "partial_new"])
-def test_a_checkpoint_with_other_keys_fails_naming_them(tmp_path, pi05_checkpoint, policies, change):
+@pytest.mark.parametrize("change", ["extra", "missing", "partial_new", "resized"])
+def test_a_checkpoint_with_other_keys_or_sizes_fails_naming_them(tmp_path, pi05_checkpoint, policies, change):
     _, jepa = policies
     state = load_file(pi05_checkpoint / "model.safetensors")
     if change == "extra":
@@ -309,10 +309,13 @@ def test_a_checkpoint_with_other_keys_fails_naming_them(tmp_path, pi05_checkpoin
     elif change == "missing":
         name = "model.action_in_proj.weight"
         del state[name]
-    else:  # a pi05_jepa checkpoint lacking one of its own keys
+    elif change == "partial_new":  # a pi05_jepa checkpoint lacking one of its own keys
         state = dict(jepa.state_dict())
         name = "model.spatial_head.fc2.weight"
         del state[name]
+    else:  # trained with another max_action_dim
+        name = "model.action_in_proj.weight"
+        state[name] = state[name][:, :16]
     (tmp_path / "ckpt").mkdir()
     save_file({k: v.contiguous() for k, v in state.items()}, tmp_path / "ckpt" / "model.safetensors")
     (tmp_path / "ckpt" / "config.json").write_text((pi05_checkpoint / "config.json").read_text())

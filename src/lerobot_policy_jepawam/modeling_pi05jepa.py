@@ -289,4 +289,9 @@ class PI05JepaPolicy(PI05Policy):
                              f"{' ...' if len(missing) > 10 else ''}, unexpected keys {unexpected[:10]}"
                              f"{' ...' if len(unexpected) > 10 else ''}. Load a pi05 or pi05_jepa checkpoint "
                              "of the same sizes (paligemma/action-expert variants, max_state/action_dim).")
+        resized = [f"{k}: {tuple(v.shape)} here, {tuple(state_dict[k].shape)} in the checkpoint"
+                   for k, v in own.items() if v.shape != state_dict[k].shape]
+        if resized:
+            raise ValueError(f"{source} has other tensor sizes than this pi05_jepa policy: {resized[:5]}. Match "
+                             "the checkpoint's `max_state_dim`/`max_action_dim`, variants and `num_future_tokens`.")
         self.load_state_dict(state_dict, strict=True)
