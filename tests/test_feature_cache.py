@@ -14,7 +14,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
-from lerobot_policy_jepawam.feature_cache import FeatureCache, _frame_batches, build, describe
+from lerobot_policy_jepawam.feature_cache import FeatureCache, _frame_batches, _plan, build, describe
 from lerobot_policy_jepawam.modeling_jepawam import camera_frames
 from lerobot_policy_jepawam.representation import encode_current, joint_target
 
@@ -42,7 +42,7 @@ def _build(cache_dir, policy, pre, meta, data, dtype="float16", shard_size=8, fr
     config = policy.config
     delta = {key: [0, config.future_offset / meta.fps] for key in config.camera_keys}
     dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta, return_uint8=True)
-    frames = frames or _frame_batches(dataset, pre, config, batch_size=4, num_workers=0)
+    frames = frames or _frame_batches(dataset, pre, _plan(config), batch_size=4, num_workers=0)
     description = describe(policy.model.encoder, config.camera_keys, config.future_offset, ("current", "target"),
                            meta)
     return build(cache_dir, description, policy.model.encoder, frames, shard_size=shard_size, dtype=dtype,
@@ -106,7 +106,7 @@ def test_an_interrupted_build_resumes_without_redoing_finished_shards(backbones,
 
     delta = {key: [0, policy.config.future_offset / meta.fps] for key in policy.config.camera_keys}
     dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta, return_uint8=True)
-    frames = _frame_batches(dataset, pre, policy.config, batch_size=4, num_workers=0)
+    frames = _frame_batches(dataset, pre, _plan(policy.config), batch_size=4, num_workers=0)
     calls = []
 
     def interrupted(lo, hi):

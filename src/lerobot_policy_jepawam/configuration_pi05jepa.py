@@ -32,6 +32,9 @@ class PI05JepaConfig(PI05Config):
     vjepa_teacher_checkpoint: str | None = None
     vjepa_allow_pickle: bool = False
 
+    # A `jepawam-cache` directory of the teacher's targets for the training dataset; unset runs the teacher.
+    feature_cache: str | None = None
+
     # L = L_flow + λ(step) L_wm, λ rising linearly from 0 to `wm_loss_weight` over `wm_warmup_steps` optimizer steps.
     wm_loss_weight: float = 0.1
     wm_warmup_steps: int = 1_000
@@ -75,7 +78,7 @@ class PI05JepaConfig(PI05Config):
         return math.isqrt(self.num_future_tokens)
 
     @property
-    def observation_delta_indices(self) -> list[int]:
+    def observation_delta_indices(self) -> list[int] | None:
         # LeRobot 0.6.1 applies one list to every observation key; the pi05_jepa processor keeps only the
-        # target cameras' t+δ frame and hands pi05 the rest at t.
-        return [0, self.future_offset]
+        # target cameras' t+δ frame and hands pi05 the rest at t. A feature cache holds the targets already.
+        return None if self.feature_cache else [0, self.future_offset]

@@ -20,6 +20,8 @@ import json
 import logging
 import os
 import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -46,10 +48,10 @@ def encoder_fingerprint(encoder: VJEPAEncoder) -> str:
 
 
 def describe(encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int, contents: tuple[str, ...],
-             dataset_meta) -> dict:
-    """The fields a cache must agree on with the training run that reads it."""
+             dataset_meta=None) -> dict:
+    """The fields a cache must agree on with the training run that reads it (the dataset's, when known)."""
     spec = encoder.spec
-    return {
+    description = {
         "format": FORMAT_VERSION,
         "encoder_sha256": encoder_fingerprint(encoder),
         "encoder": {"embed_dim": spec.embed_dim, "depth": spec.depth, "patch_size": spec.patch_size},
@@ -58,9 +60,19 @@ def describe(encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int, 
         "future_offset": future_offset,
         "camera_keys": list(camera_keys),
         "contents": list(contents),
-        "dataset": {"repo_id": dataset_meta.repo_id, "total_frames": dataset_meta.total_frames,
-                    "fps": dataset_meta.fps},
     }
+    if dataset_meta is not None:
+        description["dataset"] = {"repo_id": dataset_meta.repo_id, "total_frames": dataset_meta.total_frames,
+                                  "fps": dataset_meta.fps}
+    return description
+
+
+def open_checked(directory: str | Path, encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int,
+                 contents: tuple[str, ...], dataset_meta=None) -> "FeatureCache":
+    """The cache a training run reads, after refusing it if it was made with other settings."""
+    cache = FeatureCache(directory)
+    cache.check(describe(encoder, camera_keys, future_offset, contents, dataset_meta))
+    return cache
 
 
 class FeatureCache:
@@ -184,7 +196,39 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
 # --- `jepawam-cache` ------------------------------------------------------------------------------------
 
 
-def _encoder_for(policy_cfg) -> VJEPAEncoder:
+@dataclass
+class _Plan:
+    """What to cache for one policy type, and where its preprocessed batch keeps the frames."""
+
+    encoder: VJEPAEncoder
+    camera_keys: list[str]
+    contents: tuple[str, ...]
+    frames: Callable[[dict], tuple[Tensor, Tensor | None]]
+
+
+def _plan(policy_cfg) -> _Plan:
+    from .vjepa import build_encoder, load_pretrained
+
+    if policy_cfg.type == "pi05_jepa":  # only the ViT-g target; pi05 encodes its own images
+        from .processor_pi05jepa import future_key
+
+        cameras = policy_cfg.target_cameras
+        if not policy_cfg.vjepa_teacher_checkpoint:
+            raise ValueError("`--policy.vjepa_teacher_checkpoint` is unset: a random teacher is drawn anew by every "
+                             "policy, so targets cached from one could never be used")
+        encoder = build_encoder(policy_cfg.vjepa_teacher_preset)
+        load_pretrained(encoder, policy_cfg.vjepa_teacher_checkpoint, policy_cfg.vjepa_allow_pickle)
+        return _Plan(encoder, cameras, ("target",), lambda batch: (
+            torch.stack([batch[c] for c in cameras], 1), torch.stack([batch[future_key(c)] for c in cameras], 1)))
+
+    from .modeling_jepawam import camera_frames
+
+    contents = CONTENTS if policy_cfg.transition_loss_weight > 0 else ("current",)
+    return _Plan(_jepa_wam_encoder(policy_cfg), list(policy_cfg.camera_keys), contents,
+                 lambda batch: camera_frames(policy_cfg, batch))
+
+
+def _jepa_wam_encoder(policy_cfg) -> VJEPAEncoder:
     """The exact frozen encoder the policy trains with: from its checkpoint, or its configured V-JEPA file."""
     from .vjepa import build_encoder, load_pretrained
 
@@ -211,28 +255,24 @@ def _encoder_for(policy_cfg) -> VJEPAEncoder:
     return encoder
 
 
-def _frame_batches(dataset, preprocessor, policy_cfg, batch_size: int, num_workers: int):
+def _frame_batches(dataset, preprocessor, plan: _Plan, batch_size: int, num_workers: int):
     """frames(lo, hi) for `build`: LeRobot's loader and clamp, then the policy's own preprocessor."""
     from torch.utils.data import DataLoader, Subset
-
-    from .modeling_jepawam import camera_frames
 
     def frames(lo: int, hi: int):
         loader = DataLoader(Subset(dataset, range(lo, hi)), batch_size=batch_size, num_workers=num_workers)
         for batch in loader:
-            for key in policy_cfg.camera_keys:
+            for key in dataset.meta.camera_keys:
                 if batch[key].dtype == torch.uint8:  # as lerobot-train converts them
                     batch[key] = batch[key].to(torch.float32) / 255.0
             index = batch["index"].clone()
-            current, future = camera_frames(policy_cfg, preprocessor(batch))
+            current, future = plan.frames(preprocessor(batch))
             yield index, current, future
 
     return frames
 
 
 def _parse_and_run():
-    from dataclasses import dataclass
-
     from lerobot.configs import parser
     from lerobot.configs.default import DatasetConfig
     from lerobot.configs.policies import PreTrainedConfig
@@ -254,9 +294,9 @@ def _parse_and_run():
                 overrides = parser.get_cli_overrides("policy") or []
                 self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=overrides)
                 self.policy.pretrained_path = Path(policy_path)
-            if self.policy is None or self.policy.type != "jepa_wam":
-                raise ValueError("pass `--policy.path=CHECKPOINT` or `--policy.type=jepa_wam` with the flags "
-                                 "the training run will use (camera keys, V-JEPA preset and checkpoint, δ)")
+            if self.policy is None or self.policy.type not in ("jepa_wam", "pi05_jepa"):
+                raise ValueError("pass `--policy.path=CHECKPOINT` or `--policy.type=jepa_wam|pi05_jepa` with the "
+                                 "flags the training run will use (cameras, V-JEPA preset and checkpoint, δ)")
             if self.dtype not in DTYPES:
                 raise ValueError(f"`--dtype` must be one of {sorted(DTYPES)}, got {self.dtype!r}")
 
@@ -280,19 +320,18 @@ def _parse_and_run():
             policy_cfg.output_features = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
             policy_cfg.input_features = {k: f for k, f in features.items() if k not in policy_cfg.output_features}
         policy_cfg.validate_features()
-        contents = CONTENTS if policy_cfg.transition_loss_weight > 0 else ("current",)
-        delta = {key: [0, policy_cfg.future_offset / meta.fps] if "target" in contents else [0]
-                 for key in policy_cfg.camera_keys}
+        # Every observation key gets frames t and t+δ, as training without a cache loads them.
+        delta = {key: [0, policy_cfg.future_offset / meta.fps] for key in meta.features if key.startswith("observation.")}
         dataset = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision,
                                  delta_timestamps=delta, video_backend=cfg.dataset.video_backend, return_uint8=True)
         device = policy_cfg.device = cfg.device or policy_cfg.device or "cpu"
         preprocessor, _ = make_pre_post_processors(
             policy_cfg, pretrained_path=policy_cfg.pretrained_path, dataset_stats=meta.stats,
             preprocessor_overrides={"device_processor": {"device": device}})
-        encoder = _encoder_for(policy_cfg)
-        description = describe(encoder, policy_cfg.camera_keys, policy_cfg.future_offset, contents, meta)
-        frames = _frame_batches(dataset, preprocessor, policy_cfg, cfg.batch_size, cfg.num_workers)
-        build(cfg.cache_dir, description, encoder, frames, shard_size=cfg.shard_size, dtype=cfg.dtype,
+        plan = _plan(policy_cfg)
+        description = describe(plan.encoder, plan.camera_keys, policy_cfg.future_offset, plan.contents, meta)
+        frames = _frame_batches(dataset, preprocessor, plan, cfg.batch_size, cfg.num_workers)
+        build(cfg.cache_dir, description, plan.encoder, frames, shard_size=cfg.shard_size, dtype=cfg.dtype,
               device=device)
         print(f"feature cache ready: {cfg.cache_dir}; train with --policy.feature_cache={cfg.cache_dir}")
 

@@ -26,7 +26,7 @@ from torch import Tensor, nn
 
 from .action_expert import FlowMatchingActionExpert
 from .configuration_jepawam import JepaWamConfig
-from .feature_cache import CONTENTS, FeatureCache, describe
+from .feature_cache import CONTENTS, FeatureCache, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
 from .representation import encode_current, joint_target
 from .transition_head import TransitionHead, patch_cosine_distance
@@ -216,11 +216,9 @@ class JepaWamPolicy(PreTrainedPolicy):
             raise KeyError("`feature_cache` looks frames up by the dataset's global `index`, which this batch lacks: "
                            "train on the LeRobotDataset the cache was built from, or unset `--policy.feature_cache`")
         if self._feature_cache is None:
-            contents = CONTENTS if with_target else ("current",)
-            cache = FeatureCache(self.config.feature_cache)
-            cache.check(describe(self.model.encoder, self.config.camera_keys, self.config.future_offset, contents,
-                                 self._dataset_meta or cache.meta))
-            self._feature_cache = cache
+            self._feature_cache = open_checked(self.config.feature_cache, self.model.encoder, self.config.camera_keys,
+                                               self.config.future_offset, CONTENTS if with_target else ("current",),
+                                               self._dataset_meta)
         device = self.rng_seed.device
         z_t = self._feature_cache.lookup("current", batch["index"], device)
         return z_t, self._feature_cache.lookup("target", batch["index"], device) if with_target else None

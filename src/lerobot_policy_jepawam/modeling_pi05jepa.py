@@ -28,6 +28,7 @@ from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from .configuration_pi05jepa import PI05JepaConfig
+from .feature_cache import FeatureCache, open_checked
 from .processor_pi05jepa import future_key
 from .representation import joint_target
 from .tiny import tiny_pi05
@@ -173,10 +174,12 @@ class PI05JepaPolicy(PI05Policy):
         # dict, the optimizer or `.to()`. Only training builds it: up front when a dataset is given (lerobot-train),
         # so a bad checkpoint path fails before the first step, else at the first `forward`.
         self._teacher: tuple[VJEPAEncoder, ...] = ()
+        self._dataset_meta = dataset_meta
+        self._feature_cache: FeatureCache | None = None  # opened on the first training batch
         self.to(config.device)
         if dataset_meta is not None:
             _warn_if_offset_exceeds_episodes(config.future_offset, dataset_meta)
-            self.teacher(torch.device(config.device))
+            self.teacher(torch.device("cpu" if config.feature_cache else config.device))
         self.reset()
 
     # --- training -------------------------------------------------------------------------------
@@ -207,6 +210,8 @@ class PI05JepaPolicy(PI05Policy):
 
     def world_model_target(self, batch: dict[str, Tensor]) -> Tensor:
         """Y = sg[ViT-g(O_t, O_t+δ)] of the target cameras -> (B, V·N, D)."""
+        if self.config.feature_cache:
+            return self._cached_target(batch)
         cameras = self.config.target_cameras
         absent = [future_key(cam) for cam in cameras if future_key(cam) not in batch]
         if absent:
@@ -217,6 +222,18 @@ class PI05JepaPolicy(PI05Policy):
         current = torch.stack([batch[cam] for cam in cameras], dim=1)
         future = torch.stack([batch[future_key(cam)] for cam in cameras], dim=1)
         return joint_target(self.teacher(current.device), current, future)
+
+    def _cached_target(self, batch: dict[str, Tensor]) -> Tensor:
+        if "index" not in batch:
+            raise KeyError("`feature_cache` looks frames up by the dataset's global `index`, which this batch lacks: "
+                           "train on the LeRobotDataset the cache was built from, or unset `--policy.feature_cache`")
+        device = self.train_step.device
+        if self._feature_cache is None:
+            self._feature_cache = open_checked(self.config.feature_cache, self.teacher(torch.device("cpu")),
+                                               self.config.target_cameras, self.config.future_offset, ("target",),
+                                               self._dataset_meta)
+            self._teacher = ()  # it was only needed to check the cache's weights hash
+        return self._feature_cache.lookup("target", batch["index"], device)
 
     def _check_single_frame(self, batch: dict[str, Tensor]) -> None:
         stacked = [key for key in self.config.image_features if key in batch and batch[key].ndim == 5]
