@@ -1,0 +1,468 @@
+"""Latency of one action chunk, batch 1: deployed JEPA-WAM vs LeRobot 0.6.1 pi05 and vla_jepa, and JEPA-WAM's parts alone.
+
+    PYTHONPATH=src python benchmarks/latency.py --views 2 3 --warmup 1 --repeats 3 --json latency.json
+
+Every model is randomly initialised (no hub download) and runs in its own subprocess, so each peak RSS is its own.
+`--tiny` runs the same code path on tiny models in seconds (tests/test_benchmarks.py); it checks plumbing, not speed.
+"""
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+TASK = "put the black bowl on the plate"
+IMAGE_SIZE = 224  # camera frames as fed to every policy; each resizes them itself (JEPA-WAM to 384, pi05 to 224)
+PI05_PROMPT_TOKENS = 48  # real tokens of "Task: ..., State: ...;\nAction: " inside pi05's 200-token padded prompt
+PI05_VOCAB = 257152
+# Qwen/Qwen2.5-0.5B's config.json.
+QWEN25_05B = dict(hidden_size=896, intermediate_size=4864, num_hidden_layers=24, num_attention_heads=14,
+                  num_key_value_heads=2, vocab_size=151936, max_position_embeddings=32768, rope_theta=1e6,
+                  rms_norm_eps=1e-6, tie_word_embeddings=True)
+# Qwen/Qwen3-VL-2B-Instruct's config.json (text: Qwen3-1.7B; vision: 24 x 1024 ViT with DeepStack).
+QWEN3_VL_2B_TEXT = dict(hidden_size=2048, intermediate_size=6144, num_hidden_layers=28, num_attention_heads=16,
+                        num_key_value_heads=8, head_dim=128, vocab_size=151936, max_position_embeddings=262144,
+                        rope_parameters={"rope_type": "default", "rope_theta": 5e6,
+                                         "mrope_section": [24, 20, 20], "mrope_interleaved": True},
+                        tie_word_embeddings=True)
+QWEN3_VL_2B_VISION = dict(depth=24, hidden_size=1024, intermediate_size=4096, num_heads=16, out_hidden_size=2048,
+                          patch_size=16, spatial_merge_size=2, temporal_patch_size=2, num_position_embeddings=2304,
+                          deepstack_visual_indexes=[5, 11, 17])
+QWEN3_VL_TINY_TEXT = dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
+                          num_key_value_heads=2, head_dim=16, vocab_size=512,
+                          rope_parameters={"rope_type": "default", "rope_theta": 5e6,
+                                           "mrope_section": [4, 2, 2], "mrope_interleaved": True},
+                          tie_word_embeddings=True)
+QWEN3_VL_TINY_VISION = dict(depth=2, hidden_size=32, intermediate_size=64, num_heads=2, out_hidden_size=64,
+                            deepstack_visual_indexes=[0])
+# Qwen3-VL's preprocessor_config.json: 16 px patches merged 2x2, at least 256x256 pixels per image.
+QWEN3_VL_IMAGE_PROCESSOR = dict(patch_size=16, merge_size=2, temporal_patch_size=2, image_mean=[0.5] * 3,
+                                image_std=[0.5] * 3, size={"shortest_edge": 65536, "longest_edge": 16777216})
+QWEN3_VL_SPECIALS = ["<|vision_start|>", "<|vision_end|>", "<|image_pad|>", "<|video_pad|>"]
+# Qwen's chat layout for one user turn of images then text; vla_jepa only ever sends that.
+QWEN3_VL_CHAT_TEMPLATE = (
+    "{% for message in messages %}<|im_start|>{{ message['role'] }}\n"
+    "{% for item in message['content'] %}{% if item['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>"
+    "{% elif item['type'] == 'text' %}{{ item['text'] }}{% endif %}{% endfor %}<|im_end|>\n{% endfor %}"
+    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+)
+VLA_JEPA_PROMPT = ("Your task is {task}. Infer the temporal dynamics from frames and produce the corresponding "
+                   "policy actions.")
+
+
+@dataclass(frozen=True)
+class Setting:
+    name: str
+    cameras: tuple[str, ...]
+    state_dim: int
+    action_dim: int
+
+
+SETTINGS = {
+    2: Setting("LIBERO", ("observation.images.image", "observation.images.image2"), 8, 7),
+    3: Setting("RoboTwin", ("observation.images.head_camera", "observation.images.left_camera",
+                            "observation.images.right_camera"), 14, 14),
+}
+MODELS = ["jepa_wam", "pi05", "vla_jepa"]
+PARTS = ["jepa_wam.vjepa_encoder", "jepa_wam.qwen_trunk", "jepa_wam.dit_expert"]
+
+
+# --- backbones on disk ----------------------------------------------------------------------------
+
+
+def qwen25_dir(workdir: Path, tiny: bool) -> Path:
+    return workdir / ("qwen2.5-tiny" if tiny else "qwen2.5-0.5b-random")
+
+
+def qwen3_vl_dir(workdir: Path, tiny: bool) -> Path:
+    return workdir / ("qwen3-vl-tiny" if tiny else "qwen3-vl-2b-config")
+
+
+def prepare_backbones(workdir: Path, tiny: bool) -> None:
+    """Local stand-ins for the hub snapshots: a random Qwen2.5 with weights (JEPA-WAM loads them) and a Qwen3-VL
+    config + processor (vla_jepa's weights are built from the config in its own process, see `_random_qwen3_vl`)."""
+    from lerobot_policy_jepawam.tiny import write_tiny_qwen
+    from transformers import Qwen2Config, Qwen2Model
+
+    qwen = qwen25_dir(workdir, tiny)
+    if not (qwen / "model.safetensors").is_file():
+        corpus = [TASK, VLA_JEPA_PROMPT.format(task=TASK)]
+        write_tiny_qwen(qwen, corpus=corpus)
+        if not tiny:  # keep the tokenizer, replace the tiny trunk by a full-size random one
+            torch.manual_seed(0)
+            Qwen2Model(Qwen2Config(**QWEN25_05B)).save_pretrained(qwen)
+    if not (qwen3_vl_dir(workdir, tiny) / "config.json").is_file():
+        _write_qwen3_vl(qwen, qwen3_vl_dir(workdir, tiny), tiny)
+
+
+def _write_qwen3_vl(tokenizer_dir: Path, directory: Path, tiny: bool) -> None:
+    from transformers import AutoTokenizer, Qwen3VLConfig, Qwen3VLProcessor
+    from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
+    from transformers.models.qwen3_vl.video_processing_qwen3_vl import Qwen3VLVideoProcessor
+
+    tokenizer = AutoTokenizer.from_pretrained(tokenizer_dir)
+    tokenizer.add_tokens(QWEN3_VL_SPECIALS, special_tokens=True)
+    processor = Qwen3VLProcessor(image_processor=Qwen2VLImageProcessor(**QWEN3_VL_IMAGE_PROCESSOR),
+                                 tokenizer=tokenizer, video_processor=Qwen3VLVideoProcessor(),
+                                 chat_template=QWEN3_VL_CHAT_TEMPLATE)
+    processor.save_pretrained(directory)
+    ids = dict(zip(["vision_start_token_id", "vision_end_token_id", "image_token_id", "video_token_id"],
+                   tokenizer.convert_tokens_to_ids(QWEN3_VL_SPECIALS), strict=True))
+    text, vision = (QWEN3_VL_TINY_TEXT, QWEN3_VL_TINY_VISION) if tiny else (QWEN3_VL_2B_TEXT, QWEN3_VL_2B_VISION)
+    Qwen3VLConfig(text_config=text, vision_config=vision, tie_word_embeddings=True, **ids).save_pretrained(directory)
+
+
+# --- one runnable chunk per row -------------------------------------------------------------------
+
+
+@dataclass
+class Case:
+    run: object  # () -> Tensor: one action chunk (or one part of it)
+    module: torch.nn.Module
+    info: dict
+
+
+def _features(setting: Setting, cameras) -> tuple[dict, dict]:
+    inputs = {cam: PolicyFeature(FeatureType.VISUAL, (3, IMAGE_SIZE, IMAGE_SIZE)) for cam in cameras}
+    inputs[OBS_STATE] = PolicyFeature(FeatureType.STATE, (setting.state_dim,))
+    return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (setting.action_dim,))}
+
+
+def _observation(cameras, setting: Setting, device: str) -> dict:
+    g = torch.Generator().manual_seed(0)
+    batch = {cam: torch.rand(1, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g).to(device) for cam in cameras}
+    batch[OBS_STATE] = torch.randn(1, setting.state_dim, generator=g).to(device)
+    return batch | {"task": [TASK]}
+
+
+def jepa_wam_config(setting: Setting, workdir: Path, tiny: bool, device: str):
+    from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
+
+    preset = "tiny" if tiny else ("robotwin" if setting.name == "RoboTwin" else None)
+    # The tiny preset swaps LIBERO's default camera names for its own, so tiny runs name theirs apart.
+    cameras = [f"observation.images.cam{i}" for i in range(len(setting.cameras))] if tiny else list(setting.cameras)
+    inputs, outputs = _features(setting, cameras)
+    kwargs = dict(preset=preset, camera_keys=cameras, qwen_model=str(qwen25_dir(workdir, tiny)), vjepa_checkpoint=None,
+                  device=device, input_features=inputs, output_features=outputs)
+    return JepaWamConfig(**kwargs)
+
+
+def build_jepa_wam(setting, workdir, tiny, device) -> Case:
+    from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy
+
+    config = jepa_wam_config(setting, workdir, tiny, device)
+    policy = JepaWamPolicy(config).to(device).eval()
+    batch = _observation(config.camera_keys, setting, device)
+    return Case(lambda: policy.predict_action_chunk(batch), policy, {"chunk_size": config.chunk_size})
+
+
+def build_vjepa_encoder(setting, workdir, tiny, device) -> Case:
+    from lerobot_policy_jepawam.representation import encode_current
+    from lerobot_policy_jepawam.vjepa import build_encoder
+
+    config = jepa_wam_config(setting, workdir, tiny, device)
+    encoder = build_encoder(config.vjepa_preset).to(device).eval()
+    images = torch.rand(1, len(config.camera_keys), 3, IMAGE_SIZE, IMAGE_SIZE, device=device)
+    return Case(lambda: encode_current(encoder, images), encoder, {"image_size": encoder.spec.img_size})
+
+
+def build_qwen_trunk(setting, workdir, tiny, device) -> Case:
+    """The deployed Qwen (with its LoRA) over the deployed sequence length, fed embeddings directly."""
+    from lerobot_policy_jepawam.predictor import SharedPredictor, load_qwen
+    from lerobot_policy_jepawam.vjepa import VJEPA_PRESETS
+
+    config = jepa_wam_config(setting, workdir, tiny, device)
+    spec = VJEPA_PRESETS[config.vjepa_preset]
+    llm, tokenizer = load_qwen(config.qwen_model, weights=True)
+    predictor = SharedPredictor(config, llm, tokenizer, visual_dim=spec.embed_dim).to(device).eval()
+    prompt_ids, _ = predictor.tokenize([TASK], torch.device(device))
+    tokens = prompt_ids.shape[1] + len(config.camera_keys) * spec.num_patches + config.num_action_placeholders
+    embeds = torch.randn(1, tokens, predictor.hidden_size, device=device)
+    mask = torch.ones(1, tokens, dtype=torch.long, device=device)
+    positions = torch.arange(tokens, device=device)[None]
+
+    def run():
+        with torch.no_grad():
+            return predictor.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions).last_hidden_state
+
+    return Case(run, predictor, {"tokens": tokens})
+
+
+def build_dit_expert(setting, workdir, tiny, device) -> Case:
+    from lerobot_policy_jepawam.action_expert import FlowMatchingActionExpert
+    from transformers import AutoConfig
+
+    config = jepa_wam_config(setting, workdir, tiny, device)
+    hidden = AutoConfig.from_pretrained(config.qwen_model).hidden_size
+    expert = FlowMatchingActionExpert(config, condition_dim=hidden).to(device).eval()
+    context = torch.randn(1, config.num_action_placeholders, hidden, device=device)
+    state = torch.randn(1, setting.state_dim, device=device)
+
+    def run():
+        with torch.no_grad():
+            return expert.sample(context, state)
+
+    return Case(run, expert, {"euler_steps": config.num_inference_steps})
+
+
+def _patch_tiny_pi05() -> None:
+    """pi05 hard-codes Gemma 2B / 300M and SigLIP-So400m; shrink them (widths only: it also hard-codes 8 heads)."""
+    from lerobot.policies.pi05 import modeling_pi05
+    from transformers.models.auto import CONFIG_MAPPING
+
+    def gemma(variant):
+        width = 64 if variant == "gemma_2b" else 32
+        return modeling_pi05.GemmaConfig(width=width, depth=2, mlp_dim=2 * width, num_heads=8, num_kv_heads=1,
+                                         head_dim=16)
+
+    def paligemma():
+        config = CONFIG_MAPPING["paligemma"]()
+        config.vision_config.update(dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2))
+        return config
+
+    modeling_pi05.get_gemma_config = gemma
+    modeling_pi05.CONFIG_MAPPING = {"paligemma": paligemma, "gemma": CONFIG_MAPPING["gemma"]}
+
+
+def build_pi05(setting, workdir, tiny, device) -> Case:
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+    if tiny:
+        _patch_tiny_pi05()
+    inputs, outputs = _features(setting, setting.cameras)
+    config = PI05Config(device=device, dtype="float32", input_features=inputs, output_features=outputs)
+    policy = PI05Policy(config)
+    if tiny:  # the SigLIP projector is hard-coded to 2048 outputs
+        model = policy.model.paligemma_with_expert.paligemma.model
+        model.multi_modal_projector.linear = torch.nn.Linear(32, 64)
+    policy.to(device).eval()
+    batch = _observation(setting.cameras, setting, device)
+    tokens = torch.randint(0, PI05_VOCAB, (1, config.tokenizer_max_length), device=device)
+    mask = torch.zeros(1, config.tokenizer_max_length, dtype=torch.bool, device=device)
+    mask[:, :PI05_PROMPT_TOKENS] = True
+    batch |= {OBS_LANGUAGE_TOKENS: tokens, OBS_LANGUAGE_ATTENTION_MASK: mask}
+    info = {"chunk_size": config.chunk_size, "euler_steps": config.num_inference_steps,
+            "prompt_tokens": config.tokenizer_max_length}
+    return Case(lambda: policy.predict_action_chunk(batch), policy, info)
+
+
+def _random_qwen3_vl(directory: Path) -> None:
+    """vla_jepa calls `from_pretrained` on Qwen3-VL and V-JEPA 2; without a hub snapshot, build both from their
+    configs with random weights instead (the same architectures, in this process only)."""
+    from lerobot.policies.vla_jepa import modeling_vla_jepa, qwen_interface
+    from transformers import AutoConfig, Qwen3VLForConditionalGeneration, VJEPA2Config, VJEPA2Model
+    from transformers.models.vjepa2.video_processing_vjepa2 import VJEPA2VideoProcessor
+
+    tiny = "tiny" in directory.name
+    vjepa2 = VJEPA2Config(**(dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, pred_hidden_size=32,
+                                  pred_num_hidden_layers=1, pred_num_attention_heads=2) if tiny else {}))
+
+    class RandomQwen3VL:
+        @staticmethod
+        def from_pretrained(name, torch_dtype):
+            return Qwen3VLForConditionalGeneration._from_config(AutoConfig.from_pretrained(name), dtype=torch_dtype)
+
+    class RandomVJEPA2:
+        @staticmethod
+        def from_pretrained(name, torch_dtype):
+            return VJEPA2Model._from_config(vjepa2, dtype=torch_dtype)
+
+    class VJEPA2Processor:
+        @staticmethod
+        def from_pretrained(name):
+            return VJEPA2VideoProcessor()
+
+    qwen_interface.Qwen3VLForConditionalGeneration = RandomQwen3VL
+    modeling_vla_jepa.AutoModel = RandomVJEPA2
+    modeling_vla_jepa.AutoVideoProcessor = VJEPA2Processor
+
+
+def build_vla_jepa(setting, workdir, tiny, device) -> Case:
+    from lerobot.policies.vla_jepa.configuration_vla_jepa import VLAJEPAConfig
+    from lerobot.policies.vla_jepa.modeling_vla_jepa import VLAJEPAPolicy
+
+    directory = qwen3_vl_dir(workdir, tiny)
+    _random_qwen3_vl(directory)
+    inputs, outputs = _features(setting, setting.cameras)
+    small = dict(action_num_layers=2, action_num_heads=2, action_attention_head_dim=16, action_hidden_size=32,
+                 predictor_depth=1) if tiny else {}
+    config = VLAJEPAConfig(qwen_model_name=str(directory), torch_dtype="float32", device=device,
+                           input_features=inputs, output_features=outputs, **small)
+    policy = VLAJEPAPolicy(config).to(device).eval()
+    batch = _observation(setting.cameras, setting, device)
+    info = {"chunk_size": config.chunk_size, "euler_steps": config.num_inference_timesteps,
+            "note": "Qwen3-VL runs under vla_jepa's own bf16 autocast"}
+    return Case(lambda: policy.predict_action_chunk(batch), policy, info)
+
+
+BUILDERS = {"jepa_wam": build_jepa_wam, "pi05": build_pi05, "vla_jepa": build_vla_jepa,
+            "jepa_wam.vjepa_encoder": build_vjepa_encoder, "jepa_wam.qwen_trunk": build_qwen_trunk,
+            "jepa_wam.dit_expert": build_dit_expert}
+
+
+# --- measuring, inside the child ------------------------------------------------------------------
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _peak_rss_mb() -> float:
+    # VmHWM belongs to this process image only (ru_maxrss can carry the parent's peak across fork + exec).
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _weight_mb(module: torch.nn.Module) -> float:
+    tensors = [*module.parameters(), *module.buffers()]
+    return sum(t.numel() * t.element_size() for t in tensors) / 2**20
+
+
+def measure(case: Case, device: str, warmup: int, repeats: int) -> dict:
+    with FlopCounterMode(display=False) as counter:
+        case.run()
+    for _ in range(warmup):
+        case.run()
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        start = time.perf_counter()
+        case.run()
+        _sync(device)
+        times.append((time.perf_counter() - start) * 1e3)
+    median = statistics.median(times)
+    flops = counter.get_total_flops()
+    return {"median_ms": median, "min_ms": min(times), "max_ms": max(times), "times_ms": times,
+            "gflop": flops / 1e9, "gflops_per_s": flops / 1e9 / (median / 1e3),
+            "weight_mb": _weight_mb(case.module), "peak_rss_mb": _peak_rss_mb(), **case.info}
+
+
+def child_main(task: dict) -> None:
+    workdir, tiny, device = Path(task["workdir"]), task["tiny"], task["device"]
+    torch.manual_seed(0)
+    if task["model"] == "prepare":
+        prepare_backbones(workdir, tiny)
+        result = {}
+    else:
+        case = BUILDERS[task["model"]](SETTINGS[task["views"]], workdir, tiny, device)
+        result = measure(case, device, task["warmup"], task["repeats"])
+    print("RESULT " + json.dumps(result), flush=True)
+
+
+# --- orchestration, in the parent -----------------------------------------------------------------
+
+
+def run_child(task: dict) -> dict:
+    """One model per fresh interpreter: its RSS and allocator state start from nothing."""
+    proc = subprocess.run([sys.executable, __file__, "--child", json.dumps(task)], capture_output=True, text=True)
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    if proc.returncode or not lines:
+        reason = (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
+        return {"error": reason[-300:]}
+    return json.loads(lines[-1].removeprefix("RESULT "))
+
+
+def add_ratios(rows: list[dict]) -> dict:
+    """Ratio of every row to pi05 in the same setting, and deployed JEPA-WAM over the sum of its parts."""
+    summary = {}
+    by_key = {(r["model"], r["views"]): r for r in rows if "median_ms" in r}
+    for views in sorted({r["views"] for r in rows}):
+        pi05 = by_key.get(("pi05", views))
+        for row in (r for r in rows if r["views"] == views and "median_ms" in r):
+            row["ratio_to_pi05"] = row["median_ms"] / pi05["median_ms"] if pi05 else None
+        parts = [by_key.get((p, views)) for p in PARTS]
+        deployed = by_key.get(("jepa_wam", views))
+        if deployed and all(parts):
+            total = sum(p["median_ms"] for p in parts)
+            summary[views] = {"sum_of_parts_ms": total, "deployed_over_parts": deployed["median_ms"] / total,
+                              "deployed_over_pi05": deployed.get("ratio_to_pi05"),
+                              "rss_over_weights": deployed["peak_rss_mb"] / deployed["weight_mb"]}
+    return summary
+
+
+def _cell(row: dict, key: str, fmt: str) -> str:
+    value = row.get(key)
+    return "-" if value is None else format(value, fmt)
+
+
+def format_table(header: str, rows: list[dict], summary: dict) -> str:
+    columns = ["model", "views", "median ms", "min-max ms", "x pi05", "GFLOP", "GFLOP/s", "peak RSS MB", "weight MB"]
+    lines = [header, " | ".join(columns)]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"{r['model']} | {r['views']} | unavailable: {r['error']}")
+            continue
+        lines.append(" | ".join([
+            r["model"], str(r["views"]), _cell(r, "median_ms", ".1f"), f"{r['min_ms']:.1f}-{r['max_ms']:.1f}",
+            _cell(r, "ratio_to_pi05", ".3f"), _cell(r, "gflop", ".1f"), _cell(r, "gflops_per_s", ".1f"),
+            _cell(r, "peak_rss_mb", ".0f"), _cell(r, "weight_mb", ".0f"),
+        ]))
+    for views, s in summary.items():
+        pi05 = "-" if s["deployed_over_pi05"] is None else f"{s['deployed_over_pi05']:.3f}"
+        lines.append(f"{views} views: jepa_wam / pi05 = {pi05} (target <= 0.47 at 2 views); "
+                     f"jepa_wam / sum of parts ({s['sum_of_parts_ms']:.1f} ms) = {s['deployed_over_parts']:.3f} "
+                     f"(target <= 0.95); peak RSS / weights = {s['rss_over_weights']:.2f} (target <= 1.2)")
+    return "\n".join(lines)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--views", type=int, nargs="+", default=[2, 3], choices=sorted(SETTINGS))
+    parser.add_argument("--models", nargs="+", default=MODELS + PARTS, choices=MODELS + PARTS)
+    parser.add_argument("--warmup", type=int, default=1, help="untimed chunks after the FLOP-counting one")
+    parser.add_argument("--repeats", type=int, default=3, help="timed chunks; full size on CPU takes ~1 min each")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--json", type=Path, help="write the rows and ratios here")
+    parser.add_argument("--tiny", action="store_true", help="tiny models: validates the script in seconds")
+    parser.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "jepawam_latency",
+                        help="where the random backbones are written once and reused")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    if args.child:
+        child_main(json.loads(args.child))
+        return
+    base = dict(workdir=str(args.workdir), tiny=args.tiny, device=args.device)
+    prepared = run_child(base | {"model": "prepare"})
+    if "error" in prepared:
+        sys.exit(f"could not write the random backbones: {prepared['error']}")
+    rows = []
+    for views in args.views:
+        for model in args.models:
+            task = base | {"model": model, "views": views, "warmup": args.warmup, "repeats": args.repeats}
+            rows.append({"model": model, "views": views, "setting": SETTINGS[views].name} | run_child(task))
+            print(f"done: {model} x {views} views", file=sys.stderr, flush=True)
+    summary = add_ratios(rows)
+    header = (f"random initialisation{' (TINY models)' if args.tiny else ''}, batch 1, fp32, torch {torch.__version__},"
+              f" device {args.device}, {torch.get_num_threads()} threads, warmup {args.warmup}, repeats {args.repeats}")
+    print(format_table(header, rows, summary))
+    if args.json:
+        meta = {"header": header, "torch": torch.__version__, "device": args.device,
+                "threads": torch.get_num_threads(), "tiny": args.tiny, "random_init": True}
+        args.json.write_text(json.dumps({"meta": meta, "rows": rows, "summary": summary}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
