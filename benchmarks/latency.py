@@ -1,16 +1,16 @@
-"""Latency of one action chunk, batch 1: deployed JEPA-WAM vs LeRobot 0.6.1 pi05 and vla_jepa, and JEPA-WAM's parts alone.
+"""Latency of one action chunk at batch 1: deployed JEPA-WAM vs LeRobot 0.6.1 pi05 and vla_jepa, and its parts alone.
 
     PYTHONPATH=src python benchmarks/latency.py --views 2 3 --warmup 1 --repeats 3 --json latency.json
 
-Every model is randomly initialised (no hub download) and runs in its own subprocess, so each peak RSS is its own.
-`--tiny` runs the same code path on tiny models in seconds (tests/test_benchmarks.py); it checks plumbing, not speed.
+All weights are random (no hub download); each model runs in a fresh process, so each peak RSS is its own.
+`--tiny` runs the same path on tiny models in seconds (tests/test_benchmarks.py): it checks plumbing, not speed.
 """
 
 import argparse
 import json
+import multiprocessing
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -19,10 +19,10 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-import torch  # noqa: E402
-from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
-from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
+from torch.utils.flop_counter import FlopCounterMode
 
 TASK = "put the black bowl on the plate"
 IMAGE_SIZE = 224  # camera frames as fed to every policy; each resizes them itself (JEPA-WAM to 384, pi05 to 224)
@@ -78,6 +78,8 @@ SETTINGS = {
 }
 MODELS = ["jepa_wam", "pi05", "vla_jepa"]
 PARTS = ["jepa_wam.vjepa_encoder", "jepa_wam.qwen_trunk", "jepa_wam.dit_expert"]
+PRELOAD = ["lerobot_policy_jepawam.modeling_jepawam", "lerobot_policy_jepawam.tiny",
+           "lerobot.policies.pi05.modeling_pi05", "lerobot.policies.vla_jepa.modeling_vla_jepa"]
 
 
 # --- backbones on disk ----------------------------------------------------------------------------
@@ -94,8 +96,9 @@ def qwen3_vl_dir(workdir: Path, tiny: bool) -> Path:
 def prepare_backbones(workdir: Path, tiny: bool) -> None:
     """Local stand-ins for the hub snapshots: a random Qwen2.5 with weights (JEPA-WAM loads them) and a Qwen3-VL
     config + processor (vla_jepa's weights are built from the config in its own process, see `_random_qwen3_vl`)."""
-    from lerobot_policy_jepawam.tiny import write_tiny_qwen
     from transformers import Qwen2Config, Qwen2Model
+
+    from lerobot_policy_jepawam.tiny import write_tiny_qwen
 
     qwen = qwen25_dir(workdir, tiny)
     if not (qwen / "model.safetensors").is_file():
@@ -166,7 +169,17 @@ def build_jepa_wam(setting, workdir, tiny, device) -> Case:
     config = jepa_wam_config(setting, workdir, tiny, device)
     policy = JepaWamPolicy(config).to(device).eval()
     batch = _observation(config.camera_keys, setting, device)
-    return Case(lambda: policy.predict_action_chunk(batch), policy, {"chunk_size": config.chunk_size})
+    prompt_ids, _ = policy.model.predictor.tokenize(batch["task"], torch.device(device))
+    info = {"chunk_size": config.chunk_size, "qwen_tokens": _jepa_wam_tokens(config, prompt_ids.shape[1])}
+    return Case(lambda: policy.predict_action_chunk(batch), policy, info)
+
+
+def _jepa_wam_tokens(config, prompt_tokens: int) -> int:
+    """Qwen's sequence: the prompt with V x N visual tokens spliced in, then the action placeholders."""
+    from lerobot_policy_jepawam.vjepa import VJEPA_PRESETS
+
+    visual = len(config.camera_keys) * VJEPA_PRESETS[config.vjepa_preset].num_patches
+    return prompt_tokens + visual + config.num_action_placeholders
 
 
 def build_vjepa_encoder(setting, workdir, tiny, device) -> Case:
@@ -189,7 +202,7 @@ def build_qwen_trunk(setting, workdir, tiny, device) -> Case:
     llm, tokenizer = load_qwen(config.qwen_model, weights=True)
     predictor = SharedPredictor(config, llm, tokenizer, visual_dim=spec.embed_dim).to(device).eval()
     prompt_ids, _ = predictor.tokenize([TASK], torch.device(device))
-    tokens = prompt_ids.shape[1] + len(config.camera_keys) * spec.num_patches + config.num_action_placeholders
+    tokens = _jepa_wam_tokens(config, prompt_ids.shape[1])
     embeds = torch.randn(1, tokens, predictor.hidden_size, device=device)
     mask = torch.ones(1, tokens, dtype=torch.long, device=device)
     positions = torch.arange(tokens, device=device)[None]
@@ -198,12 +211,13 @@ def build_qwen_trunk(setting, workdir, tiny, device) -> Case:
         with torch.no_grad():
             return predictor.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions).last_hidden_state
 
-    return Case(run, predictor, {"tokens": tokens})
+    return Case(run, predictor, {"qwen_tokens": tokens})
 
 
 def build_dit_expert(setting, workdir, tiny, device) -> Case:
-    from lerobot_policy_jepawam.action_expert import FlowMatchingActionExpert
     from transformers import AutoConfig
+
+    from lerobot_policy_jepawam.action_expert import FlowMatchingActionExpert
 
     config = jepa_wam_config(setting, workdir, tiny, device)
     hidden = AutoConfig.from_pretrained(config.qwen_model).hidden_size
@@ -304,8 +318,11 @@ def build_vla_jepa(setting, workdir, tiny, device) -> Case:
                            input_features=inputs, output_features=outputs, **small)
     policy = VLAJEPAPolicy(config).to(device).eval()
     batch = _observation(setting.cameras, setting, device)
+    model = policy.model
+    inputs = model.qwen.build_inputs([[batch[cam][0] for cam in setting.cameras]], batch["task"],
+                                     model.replace_prompt, model.embodied_replace_prompt)
     info = {"chunk_size": config.chunk_size, "euler_steps": config.num_inference_timesteps,
-            "note": "Qwen3-VL runs under vla_jepa's own bf16 autocast"}
+            "qwen_tokens": inputs["input_ids"].shape[1], "note": "Qwen3-VL runs under vla_jepa's own bf16 autocast"}
     return Case(lambda: policy.predict_action_chunk(batch), policy, info)
 
 
@@ -323,7 +340,7 @@ def _sync(device: str) -> None:
 
 
 def _peak_rss_mb() -> float:
-    # VmHWM belongs to this process image only (ru_maxrss can carry the parent's peak across fork + exec).
+    # VmHWM is this process's own high-water mark, starting from the imports it was forked with.
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024
@@ -351,34 +368,49 @@ def measure(case: Case, device: str, warmup: int, repeats: int) -> dict:
         times.append((time.perf_counter() - start) * 1e3)
     median = statistics.median(times)
     flops = counter.get_total_flops()
-    return {"median_ms": median, "min_ms": min(times), "max_ms": max(times), "times_ms": times,
+    cuda = {"peak_cuda_mb": torch.cuda.max_memory_allocated() / 2**20} if device.startswith("cuda") else {}
+    return cuda | {"median_ms": median, "min_ms": min(times), "max_ms": max(times), "times_ms": times,
             "gflop": flops / 1e9, "gflops_per_s": flops / 1e9 / (median / 1e3),
-            "weight_mb": _weight_mb(case.module), "peak_rss_mb": _peak_rss_mb(), **case.info}
+            "weight_mb": _weight_mb(case.module), "peak_rss_mb": _peak_rss_mb(), "threads": torch.get_num_threads(),
+            **case.info}
 
 
-def child_main(task: dict) -> None:
+def run_task(task: dict) -> dict:
     workdir, tiny, device = Path(task["workdir"]), task["tiny"], task["device"]
     torch.manual_seed(0)
     if task["model"] == "prepare":
         prepare_backbones(workdir, tiny)
-        result = {}
-    else:
-        case = BUILDERS[task["model"]](SETTINGS[task["views"]], workdir, tiny, device)
-        result = measure(case, device, task["warmup"], task["repeats"])
-    print("RESULT " + json.dumps(result), flush=True)
+        return {}
+    case = BUILDERS[task["model"]](SETTINGS[task["views"]], workdir, tiny, device)
+    return measure(case, device, task["warmup"], task["repeats"])
+
+
+def _child(conn, task: dict) -> None:
+    try:
+        conn.send(run_task(task))
+    except Exception as err:  # noqa: BLE001 -- any failure becomes the row's "unavailable: ..." reason
+        conn.send({"error": f"{type(err).__name__}: {err}"[:300]})
+    finally:
+        conn.close()
 
 
 # --- orchestration, in the parent -----------------------------------------------------------------
 
 
 def run_child(task: dict) -> dict:
-    """One model per fresh interpreter: its RSS and allocator state start from nothing."""
-    proc = subprocess.run([sys.executable, __file__, "--child", json.dumps(task)], capture_output=True, text=True)
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
-    if proc.returncode or not lines:
-        reason = (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
-        return {"error": reason[-300:]}
-    return json.loads(lines[-1].removeprefix("RESULT "))
+    """One model per fresh process, forked from a server that has only imported the libraries: its RSS and
+    allocator start from the imports alone, and no child pays the imports again."""
+    ctx = multiprocessing.get_context("forkserver")
+    receiver, sender = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(sender, task))
+    proc.start()
+    sender.close()  # so that a child killed before it answers (e.g. out of memory) reads as EOF here
+    try:
+        result = receiver.recv()
+    except EOFError:
+        result = None
+    proc.join()
+    return result if result is not None else {"error": f"the process died (exit code {proc.exitcode})"}
 
 
 def add_ratios(rows: list[dict]) -> dict:
@@ -418,7 +450,8 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
         ]))
     for views, s in summary.items():
         pi05 = "-" if s["deployed_over_pi05"] is None else f"{s['deployed_over_pi05']:.3f}"
-        lines.append(f"{views} views: jepa_wam / pi05 = {pi05} (target <= 0.47 at 2 views); "
+        target = " (target <= 0.47)" if views == 2 else ""
+        lines.append(f"{views} views: jepa_wam / pi05 = {pi05}{target}; "
                      f"jepa_wam / sum of parts ({s['sum_of_parts_ms']:.1f} ms) = {s['deployed_over_parts']:.3f} "
                      f"(target <= 0.95); peak RSS / weights = {s['rss_over_weights']:.2f} (target <= 1.2)")
     return "\n".join(lines)
@@ -435,15 +468,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--tiny", action="store_true", help="tiny models: validates the script in seconds")
     parser.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "jepawam_latency",
                         help="where the random backbones are written once and reused")
-    parser.add_argument("--child", help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
 
 def main(argv=None) -> None:
     args = parse_args(argv)
-    if args.child:
-        child_main(json.loads(args.child))
-        return
+    multiprocessing.set_forkserver_preload(["__main__", *PRELOAD])
     base = dict(workdir=str(args.workdir), tiny=args.tiny, device=args.device)
     prepared = run_child(base | {"model": "prepare"})
     if "error" in prepared:

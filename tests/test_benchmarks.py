@@ -1,0 +1,47 @@
+"""benchmarks/latency.py end to end on tiny models: every row built in a process of its own, timed, written out."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import psutil
+import pytest
+
+SCRIPT = Path(__file__).parents[1] / "benchmarks" / "latency.py"
+ROWS = ["jepa_wam", "pi05", "vla_jepa", "jepa_wam.vjepa_encoder", "jepa_wam.qwen_trunk", "jepa_wam.dit_expert"]
+
+
+def _run(cmd: list[str], timeout: int) -> str:
+    env = os.environ | {"HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "2"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        # The benchmark runs each model in a child of its own: kill those too, not just the parent.
+        tree = psutil.Process(proc.pid)
+        for p in [*tree.children(recursive=True), tree]:
+            p.kill()
+        pytest.fail(f"timed out after {timeout}s: {' '.join(cmd)}\n{proc.communicate()[0][-3000:]}")
+    assert proc.returncode == 0, out[-3000:]
+    return out
+
+
+def test_tiny_latency_benchmark(tmp_path):
+    out_json = tmp_path / "latency.json"
+    log = _run([sys.executable, str(SCRIPT), "--tiny", "--repeats", "1", "--warmup", "0",
+                "--workdir", str(tmp_path / "backbones"), "--json", str(out_json)], timeout=120)
+    report = json.loads(out_json.read_text())
+    assert report["meta"]["random_init"] and report["meta"]["tiny"]
+    assert "random initialisation" in log
+    rows = {(row["model"], row["views"]): row for row in report["rows"]}
+    assert sorted(rows) == sorted((model, views) for model in ROWS for views in (2, 3))
+    for name, row in rows.items():
+        assert "error" not in row, f"{name}: {row.get('error')}"
+        assert row["median_ms"] > 0 and row["gflop"] > 0 and row["peak_rss_mb"] > 0 and row["weight_mb"] > 0
+    for views in (2, 3):
+        assert rows["pi05", views]["ratio_to_pi05"] == pytest.approx(1.0)
+        summary = report["summary"][str(views)]
+        assert summary["sum_of_parts_ms"] == pytest.approx(sum(rows[p, views]["median_ms"] for p in ROWS[3:]))
+        assert summary["deployed_over_parts"] > 0
