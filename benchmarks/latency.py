@@ -10,10 +10,12 @@ import argparse
 import json
 import multiprocessing
 import os
+import shutil
 import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,8 +61,6 @@ QWEN3_VL_CHAT_TEMPLATE = (
     "{% elif item['type'] == 'text' %}{{ item['text'] }}{% endif %}{% endfor %}<|im_end|>\n{% endfor %}"
     "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
 )
-VLA_JEPA_PROMPT = ("Your task is {task}. Infer the temporal dynamics from frames and produce the corresponding "
-                   "policy actions.")
 
 
 @dataclass(frozen=True)
@@ -96,19 +96,35 @@ def qwen3_vl_dir(workdir: Path, tiny: bool) -> Path:
 def prepare_backbones(workdir: Path, tiny: bool) -> None:
     """Local stand-ins for the hub snapshots: a random Qwen2.5 with weights (JEPA-WAM loads them) and a Qwen3-VL
     config + processor (vla_jepa's weights are built from the config in its own process, see `_random_qwen3_vl`)."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    qwen, qwen3_vl = qwen25_dir(workdir, tiny), qwen3_vl_dir(workdir, tiny)
+    if not qwen.is_dir():
+        _write_atomically(qwen, lambda tmp: _write_qwen25(tmp, tiny))
+    if not qwen3_vl.is_dir():
+        _write_atomically(qwen3_vl, lambda tmp: _write_qwen3_vl(qwen, tmp, tiny))
+
+
+def _write_atomically(directory: Path, write) -> None:
+    """A run killed halfway must not leave a directory that the next run reuses as complete (e.g. a tiny Qwen
+    trunk not yet replaced by the full-size one)."""
+    partial = directory.with_name(directory.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    write(partial)
+    partial.rename(directory)
+
+
+def _write_qwen25(directory: Path, tiny: bool) -> None:
+    from lerobot.policies.vla_jepa.configuration_vla_jepa import VLAJEPAConfig
     from transformers import Qwen2Config, Qwen2Model
 
     from lerobot_policy_jepawam.tiny import write_tiny_qwen
 
-    qwen = qwen25_dir(workdir, tiny)
-    if not (qwen / "model.safetensors").is_file():
-        corpus = [TASK, VLA_JEPA_PROMPT.format(task=TASK)]
-        write_tiny_qwen(qwen, corpus=corpus)
-        if not tiny:  # keep the tokenizer, replace the tiny trunk by a full-size random one
-            torch.manual_seed(0)
-            Qwen2Model(Qwen2Config(**QWEN25_05B)).save_pretrained(qwen)
-    if not (qwen3_vl_dir(workdir, tiny) / "config.json").is_file():
-        _write_qwen3_vl(qwen, qwen3_vl_dir(workdir, tiny), tiny)
+    # One tokenizer serves both Qwens; train it on both prompts so neither falls apart into single bytes.
+    vla_prompt = VLAJEPAConfig.prompt_template.format(instruction=TASK, actions="", e_actions="")
+    write_tiny_qwen(directory, corpus=[TASK, vla_prompt])
+    if not tiny:  # keep the tokenizer, replace the tiny trunk by a full-size random one
+        torch.manual_seed(0)
+        Qwen2Model(Qwen2Config(**QWEN25_05B)).save_pretrained(directory)
 
 
 def _write_qwen3_vl(tokenizer_dir: Path, directory: Path, tiny: bool) -> None:
@@ -133,7 +149,7 @@ def _write_qwen3_vl(tokenizer_dir: Path, directory: Path, tiny: bool) -> None:
 
 @dataclass
 class Case:
-    run: object  # () -> Tensor: one action chunk (or one part of it)
+    run: Callable[[], torch.Tensor]  # one action chunk, or one part of it
     module: torch.nn.Module
     info: dict
 
@@ -274,14 +290,13 @@ def build_pi05(setting, workdir, tiny, device) -> Case:
     return Case(lambda: policy.predict_action_chunk(batch), policy, info)
 
 
-def _random_qwen3_vl(directory: Path) -> None:
+def _random_qwen3_vl(tiny: bool) -> None:
     """vla_jepa calls `from_pretrained` on Qwen3-VL and V-JEPA 2; without a hub snapshot, build both from their
     configs with random weights instead (the same architectures, in this process only)."""
     from lerobot.policies.vla_jepa import modeling_vla_jepa, qwen_interface
     from transformers import AutoConfig, Qwen3VLForConditionalGeneration, VJEPA2Config, VJEPA2Model
     from transformers.models.vjepa2.video_processing_vjepa2 import VJEPA2VideoProcessor
 
-    tiny = "tiny" in directory.name
     vjepa2 = VJEPA2Config(**(dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, pred_hidden_size=32,
                                   pred_num_hidden_layers=1, pred_num_attention_heads=2) if tiny else {}))
 
@@ -309,12 +324,11 @@ def build_vla_jepa(setting, workdir, tiny, device) -> Case:
     from lerobot.policies.vla_jepa.configuration_vla_jepa import VLAJEPAConfig
     from lerobot.policies.vla_jepa.modeling_vla_jepa import VLAJEPAPolicy
 
-    directory = qwen3_vl_dir(workdir, tiny)
-    _random_qwen3_vl(directory)
+    _random_qwen3_vl(tiny)
     inputs, outputs = _features(setting, setting.cameras)
     small = dict(action_num_layers=2, action_num_heads=2, action_attention_head_dim=16, action_hidden_size=32,
                  predictor_depth=1) if tiny else {}
-    config = VLAJEPAConfig(qwen_model_name=str(directory), torch_dtype="float32", device=device,
+    config = VLAJEPAConfig(qwen_model_name=str(qwen3_vl_dir(workdir, tiny)), torch_dtype="float32", device=device,
                            input_features=inputs, output_features=outputs, **small)
     policy = VLAJEPAPolicy(config).to(device).eval()
     batch = _observation(setting.cameras, setting, device)
@@ -448,6 +462,7 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
             _cell(r, "ratio_to_pi05", ".3f"), _cell(r, "gflop", ".1f"), _cell(r, "gflops_per_s", ".1f"),
             _cell(r, "peak_rss_mb", ".0f"), _cell(r, "weight_mb", ".0f"),
         ]))
+    lines += sorted({f"{r['model']}: {r['note']}" for r in rows if "note" in r})
     for views, s in summary.items():
         pi05 = "-" if s["deployed_over_pi05"] is None else f"{s['deployed_over_pi05']:.3f}"
         target = " (target <= 0.47)" if views == 2 else ""
@@ -462,7 +477,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--views", type=int, nargs="+", default=[2, 3], choices=sorted(SETTINGS))
     parser.add_argument("--models", nargs="+", default=MODELS + PARTS, choices=MODELS + PARTS)
     parser.add_argument("--warmup", type=int, default=1, help="untimed chunks after the FLOP-counting one")
-    parser.add_argument("--repeats", type=int, default=3, help="timed chunks; full size on CPU takes ~1 min each")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="timed chunks; on 2 CPU cores a full-size pi05 chunk takes about a minute")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--json", type=Path, help="write the rows and ratios here")
     parser.add_argument("--tiny", action="store_true", help="tiny models: validates the script in seconds")
@@ -482,8 +498,9 @@ def main(argv=None) -> None:
     for views in args.views:
         for model in args.models:
             task = base | {"model": model, "views": views, "warmup": args.warmup, "repeats": args.repeats}
+            start = time.perf_counter()
             rows.append({"model": model, "views": views, "setting": SETTINGS[views].name} | run_child(task))
-            print(f"done: {model} x {views} views", file=sys.stderr, flush=True)
+            print(f"done: {model}, {views} views, in {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
     summary = add_ratios(rows)
     header = (f"random initialisation{' (TINY models)' if args.tiny else ''}, batch 1, fp32, torch {torch.__version__},"
               f" device {args.device}, {torch.get_num_threads()} threads, warmup {args.warmup}, repeats {args.repeats}")
