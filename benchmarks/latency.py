@@ -368,8 +368,19 @@ def _weight_mb(module: torch.nn.Module) -> float:
     return sum(t.numel() * t.element_size() for t in tensors) / 2**20
 
 
+def _sdpa_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    """QK^T and PV for every query head (GQA's shared key/value heads included)."""
+    b, h, s_q, d_q = query_shape
+    return 2 * b * h * s_q * key_shape[-2] * (d_q + value_shape[-1])
+
+
+# PyTorch counts SDPA only on its GPU kernels; on CPU, JEPA-WAM's and vla_jepa's attention would count as free
+# while pi05's eager attention (plain matmuls) would not.
+SDPA_FLOPS = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _sdpa_flops}
+
+
 def measure(case: Case, device: str, warmup: int, repeats: int) -> dict:
-    with FlopCounterMode(display=False) as counter:
+    with FlopCounterMode(display=False, custom_mapping=SDPA_FLOPS) as counter:
         case.run()
     for _ in range(warmup):
         case.run()
@@ -459,7 +470,7 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
             continue
         lines.append(" | ".join([
             r["model"], str(r["views"]), _cell(r, "median_ms", ".1f"), f"{r['min_ms']:.1f}-{r['max_ms']:.1f}",
-            _cell(r, "ratio_to_pi05", ".3f"), _cell(r, "gflop", ".1f"), _cell(r, "gflops_per_s", ".1f"),
+            _cell(r, "ratio_to_pi05", ".3f"), _cell(r, "gflop", ".4g"), _cell(r, "gflops_per_s", ".4g"),
             _cell(r, "peak_rss_mb", ".0f"), _cell(r, "weight_mb", ".0f"),
         ]))
     lines += sorted({f"{r['model']}: {r['note']}" for r in rows if "note" in r})
