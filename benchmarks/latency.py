@@ -354,13 +354,10 @@ def _sync(device: str) -> None:
 
 
 def _peak_rss_mb() -> float:
-    # VmHWM is this process's own high-water mark, starting from the imports it was forked with.
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    # VmHWM is this process's own high-water mark, starting from the imports it was forked with (Linux only, as
+    # the forkserver is Unix only).
+    status = Path("/proc/self/status").read_text()
+    return int(next(line for line in status.splitlines() if line.startswith("VmHWM:")).split()[1]) / 1024
 
 
 def _weight_mb(module: torch.nn.Module) -> float:
@@ -391,13 +388,13 @@ def measure(case: Case, device: str, warmup: int, repeats: int) -> dict:
         case.run()
         _sync(device)
         times.append((time.perf_counter() - start) * 1e3)
-    median = statistics.median(times)
-    flops = counter.get_total_flops()
-    cuda = {"peak_cuda_mb": torch.cuda.max_memory_allocated() / 2**20} if device.startswith("cuda") else {}
-    return cuda | {"median_ms": median, "min_ms": min(times), "max_ms": max(times), "times_ms": times,
-            "gflop": flops / 1e9, "gflops_per_s": flops / 1e9 / (median / 1e3),
-            "weight_mb": _weight_mb(case.module), "peak_rss_mb": _peak_rss_mb(), "threads": torch.get_num_threads(),
-            **case.info}
+    median, flops = statistics.median(times), counter.get_total_flops()
+    result = {"median_ms": median, "min_ms": min(times), "max_ms": max(times), "times_ms": times,
+              "gflop": flops / 1e9, "gflops_per_s": flops / 1e9 / (median / 1e3), "weight_mb": _weight_mb(case.module),
+              "peak_rss_mb": _peak_rss_mb(), "threads": torch.get_num_threads(), **case.info}
+    if device.startswith("cuda"):
+        result["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    return result
 
 
 def run_task(task: dict) -> dict:
@@ -435,7 +432,10 @@ def run_child(task: dict) -> dict:
     except EOFError:
         result = None
     proc.join()
-    return result if result is not None else {"error": f"the process died (exit code {proc.exitcode})"}
+    if result is None:
+        hint = " (SIGKILL: out of memory? full-size pi05 needs ~17 GB)" if proc.exitcode == -9 else ""
+        result = {"error": f"the process died with exit code {proc.exitcode}{hint}"}
+    return result
 
 
 def add_ratios(rows: list[dict]) -> dict:
@@ -500,6 +500,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> None:
     args = parse_args(argv)
+    if args.repeats < 1 or args.warmup < 0:
+        sys.exit("--repeats must be at least 1 and --warmup at least 0")
     multiprocessing.set_forkserver_preload(["__main__", *PRELOAD])
     base = dict(workdir=str(args.workdir), tiny=args.tiny, device=args.device)
     prepared = run_child(base | {"model": "prepare"})
