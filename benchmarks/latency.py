@@ -76,6 +76,9 @@ SETTINGS = {
     3: Setting("RoboTwin", ("observation.images.head_camera", "observation.images.left_camera",
                             "observation.images.right_camera"), 14, 14),
 }
+# The speed issue's measurements (one core, fp32, random weights, batch 1), in seconds per chunk, to compare against.
+ISSUE_REFERENCE_S = {"pi05, 2 views (3.7 TFLOP)": 104, "pi05, 3 views": 139, "vla_jepa, 2 views": 31,
+                     "V-JEPA ViT-L 384 x 2 views": 19.9, "Qwen2-0.5B over ~1.26k tokens": 25.3, "DiT-L 4 steps": 5.4}
 MODELS = ["jepa_wam", "pi05", "vla_jepa"]
 PARTS = ["jepa_wam.vjepa_encoder", "jepa_wam.qwen_trunk", "jepa_wam.dit_expert"]
 PRELOAD = ["lerobot_policy_jepawam.modeling_jepawam", "lerobot_policy_jepawam.tiny",
@@ -474,6 +477,7 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
             _cell(r, "peak_rss_mb", ".0f"), _cell(r, "weight_mb", ".0f"),
         ]))
     lines += sorted({f"{r['model']}: {r['note']}" for r in rows if "note" in r})
+    lines.append("issue's one-core reference, s per chunk: " + "; ".join(f"{k}: {v}" for k, v in ISSUE_REFERENCE_S.items()))
     for views, s in summary.items():
         pi05 = "-" if s["deployed_over_pi05"] is None else f"{s['deployed_over_pi05']:.3f}"
         target = " (target <= 0.47)" if views == 2 else ""
@@ -489,7 +493,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--models", nargs="+", default=MODELS + PARTS, choices=MODELS + PARTS)
     parser.add_argument("--warmup", type=int, default=1, help="untimed chunks after the FLOP-counting one")
     parser.add_argument("--repeats", type=int, default=3,
-                        help="timed chunks; on 2 CPU cores a full-size pi05 chunk takes about a minute")
+                        help="timed chunks; on 2 CPU cores a full-size pi05 chunk takes over a minute and the "
+                        "default full run about an hour")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--json", type=Path, help="write the rows and ratios here")
     parser.add_argument("--tiny", action="store_true", help="tiny models: validates the script in seconds")
@@ -520,7 +525,8 @@ def main(argv=None) -> None:
     print(format_table(header, rows, summary))
     if args.json:
         meta = {"header": header, "torch": torch.__version__, "device": args.device,
-                "threads": torch.get_num_threads(), "tiny": args.tiny, "random_init": True}
+                "threads": torch.get_num_threads(), "tiny": args.tiny, "random_init": True,
+                "issue_reference_one_core_s": ISSUE_REFERENCE_S}
         args.json.write_text(json.dumps({"meta": meta, "rows": rows, "summary": summary}, indent=2))
 
 
