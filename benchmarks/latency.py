@@ -477,7 +477,8 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
             _cell(r, "peak_rss_mb", ".0f"), _cell(r, "weight_mb", ".0f"),
         ]))
     lines += sorted({f"{r['model']}: {r['note']}" for r in rows if "note" in r})
-    lines.append("issue's one-core reference, s per chunk: " + "; ".join(f"{k}: {v}" for k, v in ISSUE_REFERENCE_S.items()))
+    reference = "; ".join(f"{k}: {v}" for k, v in ISSUE_REFERENCE_S.items())
+    lines.append(f"issue's one-core reference, s per chunk: {reference}")
     for views, s in summary.items():
         pi05 = "-" if s["deployed_over_pi05"] is None else f"{s['deployed_over_pi05']:.3f}"
         target = " (target <= 0.47)" if views == 2 else ""
