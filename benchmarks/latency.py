@@ -28,13 +28,15 @@ from torch.utils.flop_counter import FlopCounterMode
 
 TASK = "put the black bowl on the plate"
 IMAGE_SIZE = 224  # camera frames as fed to every policy; each resizes them itself (JEPA-WAM to 384, pi05 to 224)
-PI05_PROMPT_TOKENS = 48  # real tokens of "Task: ..., State: ...;\nAction: " inside pi05's 200-token padded prompt
+# About the length of pi05's "Task: ..., State: ...;\nAction: " prompt; it attends over all 200 padded positions anyway.
+PI05_PROMPT_TOKENS = 48
 PI05_VOCAB = 257152
 # Qwen/Qwen2.5-0.5B's config.json.
 QWEN25_05B = dict(hidden_size=896, intermediate_size=4864, num_hidden_layers=24, num_attention_heads=14,
                   num_key_value_heads=2, vocab_size=151936, max_position_embeddings=32768, rope_theta=1e6,
                   rms_norm_eps=1e-6, tie_word_embeddings=True)
-# Qwen/Qwen3-VL-2B-Instruct's config.json (text: Qwen3-1.7B; vision: 24 x 1024 ViT with DeepStack).
+# Qwen/Qwen3-VL-2B-Instruct's config.json (text: Qwen3-1.7B; vision: 24 x 1024 ViT with DeepStack), written from
+# memory with no hub access; it gives vla_jepa the 2.77B parameters that shared/reference/peers.md counts.
 QWEN3_VL_2B_TEXT = dict(hidden_size=2048, intermediate_size=6144, num_hidden_layers=28, num_attention_heads=16,
                         num_key_value_heads=8, head_dim=128, vocab_size=151936, max_position_embeddings=262144,
                         rope_parameters={"rope_type": "default", "rope_theta": 5e6,
@@ -50,7 +52,8 @@ QWEN3_VL_TINY_TEXT = dict(hidden_size=64, intermediate_size=128, num_hidden_laye
                           tie_word_embeddings=True)
 QWEN3_VL_TINY_VISION = dict(depth=2, hidden_size=32, intermediate_size=64, num_heads=2, out_hidden_size=64,
                             deepstack_visual_indexes=[0])
-# Qwen3-VL's preprocessor_config.json: 16 px patches merged 2x2, at least 256x256 pixels per image.
+# Qwen3-VL's preprocessor_config.json (from memory): 16 px patches merged 2x2, at least 256x256 pixels per image,
+# so a 224x224 frame becomes 64 visual tokens.
 QWEN3_VL_IMAGE_PROCESSOR = dict(patch_size=16, merge_size=2, temporal_patch_size=2, image_mean=[0.5] * 3,
                                 image_std=[0.5] * 3, size={"shortest_edge": 65536, "longest_edge": 16777216})
 QWEN3_VL_SPECIALS = ["<|vision_start|>", "<|vision_end|>", "<|image_pad|>", "<|video_pad|>"]
