@@ -36,7 +36,7 @@ QWEN25_05B = dict(hidden_size=896, intermediate_size=4864, num_hidden_layers=24,
                   num_key_value_heads=2, vocab_size=151936, max_position_embeddings=32768, rope_theta=1e6,
                   rms_norm_eps=1e-6, tie_word_embeddings=True)
 # Qwen/Qwen3-VL-2B-Instruct's config.json (text: Qwen3-1.7B; vision: 24 x 1024 ViT with DeepStack), written from
-# memory with no hub access; it gives vla_jepa the 2.77B parameters that shared/reference/peers.md counts.
+# memory with no hub access; it gives vla_jepa the 2.77B parameters that the project's peers.md notes count.
 QWEN3_VL_2B_TEXT = dict(hidden_size=2048, intermediate_size=6144, num_hidden_layers=28, num_attention_heads=16,
                         num_key_value_heads=8, head_dim=128, vocab_size=151936, max_position_embeddings=262144,
                         rope_parameters={"rope_type": "default", "rope_theta": 5e6,
