@@ -148,3 +148,32 @@ def test_cache_cli_then_lerobot_train_reads_it(backbones, data, tmp_path):
                 "--batch_size=2", "--num_workers=0", "--log_freq=1", "--steps=2", "--save_checkpoint=false",
                 "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}"], tmp_path)
     assert min(float(x) for x in re.findall(r"transition_loss:([0-9.]+)", log)) > 0
+
+
+def test_pi05_jepa_reads_the_same_teacher_targets_from_the_cache(data, tmp_path):
+    from test_pi05_jepa import jepa_config
+
+    from lerobot_policy_jepawam.modeling_pi05jepa import PI05JepaPolicy
+    from lerobot_policy_jepawam.tiny import write_tiny_paligemma_tokenizer, write_tiny_vjepa
+
+    meta = LeRobotDataset(REPO, root=data).meta
+    tokenizer = write_tiny_paligemma_tokenizer(tmp_path / "tok", corpus=["pick up the red block"])
+    teacher = write_tiny_vjepa(tmp_path / "teacher.pt", preset="vit_tiny", seed=3)
+    settings = dict(tokenizer_name=str(tokenizer), tokenizer_max_length=48, future_offset=3,
+                    vjepa_teacher_checkpoint=str(teacher), target_camera_keys=list(CAMERAS))
+    live_cfg = jepa_config(**settings)
+    pre, _ = make_pre_post_processors(live_cfg, dataset_stats=meta.stats)
+    plan = _plan(live_cfg)
+    delta = {key: [0, 3 / meta.fps] for key in meta.features if key.startswith("observation.")}
+    dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta)
+    build(tmp_path / "cache", describe(plan.encoder, plan.camera_keys, 3, plan.contents, meta), plan.encoder,
+          _frame_batches(dataset, pre, plan, batch_size=4, num_workers=0), shard_size=8, show_progress=False)
+
+    live_batch = pre(torch.utils.data.default_collate([dataset[i] for i in (0, 9, 15)]))
+    cached_cfg = jepa_config(**settings, feature_cache=str(tmp_path / "cache"))
+    assert cached_cfg.observation_delta_indices is None  # the t+δ frame is not decoded any more
+    cached = PI05JepaPolicy(cached_cfg, dataset_meta=meta)
+    expected = PI05JepaPolicy(live_cfg, dataset_meta=meta).world_model_target(live_batch)
+    got = cached.world_model_target({"index": live_batch["index"]})
+    assert got.shape == expected.shape and torch.allclose(got, expected, rtol=1e-2, atol=1e-2)
+    assert not cached._teacher  # loaded only to check the cache's weights hash
