@@ -1,4 +1,5 @@
-"""benchmarks/latency.py end to end on tiny models: every row built in a process of its own, timed, written out."""
+"""The benchmarks end to end on tiny models: latency (every row built in a process of its own) and the training
+step with and without the feature cache, timed and written out."""
 
 import json
 import os
@@ -45,3 +46,13 @@ def test_tiny_latency_benchmark(tmp_path):
         summary = report["summary"][str(views)]
         assert summary["sum_of_parts_ms"] == pytest.approx(sum(rows[p, views]["median_ms"] for p in ROWS[3:]))
         assert summary["deployed_over_parts"] > 0
+
+
+def test_tiny_train_step_benchmark(tmp_path):
+    out_json = tmp_path / "train_step.json"
+    log = _run([sys.executable, str(SCRIPT.with_name("train_step.py")), "--size", "tiny", "--steps", "1",
+                "--warmup", "1", "--workdir", str(tmp_path), "--json", str(out_json)], timeout=120)
+    (row,) = json.loads(out_json.read_text())
+    assert "random initialisation" in log and row["size"] == "tiny"
+    assert row["on_the_fly"]["median_s"] > 0 and row["cached"]["median_s"] > 0 and row["cache_build_s_per_frame"] > 0
+    assert row["ratio"] == pytest.approx(row["cached"]["median_s"] / row["on_the_fly"]["median_s"])
