@@ -218,3 +218,17 @@ def test_cached_condition_keys_values_match_the_plain_euler_loop(make_config):
         t = torch.full((2,), k / expert.num_inference_steps)
         x = x + expert.velocity(x, t, state, context) / expert.num_inference_steps
     torch.testing.assert_close(expert.sample(context, state, noise), x, atol=1e-5, rtol=1e-5)
+
+
+def test_deployment_autocasts_only_on_cuda_and_compiles_only_when_asked(make_config):
+    from lerobot_policy_jepawam.modeling_jepawam import deploy_autocast_dtype
+
+    assert deploy_autocast_dtype(make_config(dtype="bfloat16"), "cuda") is torch.bfloat16
+    assert deploy_autocast_dtype(make_config(dtype="float16"), "cuda") is torch.float16
+    assert deploy_autocast_dtype(make_config(dtype="bfloat16"), "cpu") is None
+    assert deploy_autocast_dtype(make_config(dtype="float32"), "cuda") is None
+    compiled = _policy(make_config, compile_model=True)
+    blocks = (compiled.model.encoder, compiled.model.predictor.llm, compiled.model.action_expert.model)
+    assert all(m._compiled_call_impl is not None for m in blocks)
+    assert _policy(make_config).model.encoder._compiled_call_impl is None
+    assert compiled.state_dict().keys() == _policy(make_config).state_dict().keys()

@@ -126,8 +126,11 @@ class JepaWamConfig(PreTrainedConfig):
     # Training only: deployment always encodes the live camera frames.
     feature_cache: str | None = None
 
-    # Training (paper appendix A.3). `dtype` sets lerobot-train's mixed precision.
+    # Training (paper appendix A.3). `dtype` sets lerobot-train's mixed precision, and on CUDA deployment
+    # (`predict_action_chunk`) runs under autocast to it; float32 turns both off.
     dtype: str = "bfloat16"
+    # torch.compile the encoder, Qwen and the DiT (on their first call; training and deployment alike).
+    compile_model: bool = False
     optimizer_lr: float = 2e-4
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
     optimizer_eps: float = 1e-8

@@ -112,6 +112,13 @@ def camera_frames(config: JepaWamConfig, batch: dict[str, Tensor]) -> tuple[Tens
     return torch.stack(current, 1), (torch.stack(future, 1) if future else None)
 
 
+def deploy_autocast_dtype(config: JepaWamConfig, device_type: str) -> torch.dtype | None:
+    """The autocast dtype of deployment: `dtype` on CUDA; none on CPU, where bf16 matmuls are rarely faster."""
+    if device_type != "cuda" or config.dtype == "float32":
+        return None
+    return getattr(torch, config.dtype)
+
+
 def _warn_if_offset_exceeds_episodes(config: JepaWamConfig, dataset_meta) -> None:
     episodes = getattr(dataset_meta, "episodes", None)
     if config.transition_loss_weight <= 0 or episodes is None or len(episodes) == 0:
@@ -143,6 +150,9 @@ class JepaWamPolicy(PreTrainedPolicy):
         if dataset_meta is not None:
             _warn_if_offset_exceeds_episodes(config, dataset_meta)
         self._dataset_meta = dataset_meta
+        if config.compile_model:
+            for module in (self.model.encoder, self.model.predictor.llm, self.model.action_expert.model):
+                module.compile()  # in place: the state dict keeps its keys
         self._feature_cache: FeatureCache | None = None  # opened on the first training batch that needs it
         self.reset()
 
@@ -229,7 +239,10 @@ class JepaWamPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """(B, chunk_size, action_dim) from the current frames only: no target, no transition head."""
         images, _ = camera_frames(self.config, batch)
-        return self.model.sample_actions(images, self._state(batch), self._tasks(batch, len(images)), noise)
+        amp = deploy_autocast_dtype(self.config, self.rng_seed.device.type)
+        with torch.autocast(self.rng_seed.device.type, dtype=amp, enabled=amp is not None):
+            actions = self.model.sample_actions(images, self._state(batch), self._tasks(batch, len(images)), noise)
+        return actions.float()
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
