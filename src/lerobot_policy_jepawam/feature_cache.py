@@ -75,6 +75,14 @@ def open_checked(directory: str | Path, encoder: VJEPAEncoder, camera_keys: list
     return cache
 
 
+def frame_index(batch: dict) -> Tensor:
+    """The global dataset `index` of a training batch's frames: what cached features are looked up by."""
+    if "index" not in batch:
+        raise KeyError("`feature_cache` looks frames up by the dataset's global `index`, which this batch lacks: "
+                       "train on the LeRobotDataset the cache was built from, or unset `--policy.feature_cache`")
+    return batch["index"]
+
+
 class FeatureCache:
     """Read side: memory-mapped shards, looked up by global frame index."""
 
@@ -102,7 +110,7 @@ class FeatureCache:
                              "run the same `jepawam-cache` command again to finish it")
 
     def _path(self, content: str, shard: int) -> Path:
-        return self.directory / content / f"{shard:05d}.npy"
+        return _shard_path(self.directory, content, shard)
 
     def _shard(self, content: str, shard: int) -> np.ndarray:
         if (content, shard) not in self._shards:
@@ -122,6 +130,10 @@ def _differences(have: dict, want: dict) -> str:
     diffs = [f"{k}: cache has {have.get(k)!r}, needed {v!r}" for k, v in want.items()
              if (not set(v) <= set(have.get(k, ())) if k == "contents" else have.get(k) != v)]
     return "; ".join(diffs)
+
+
+def _shard_path(directory: Path, content: str, shard: int) -> Path:
+    return directory / content / f"{shard:05d}.npy"
 
 
 def _shard_ranges(total: int, shard_size: int) -> list[tuple[int, int]]:
@@ -169,7 +181,7 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
     torch_dtype, np_dtype = DTYPES[dtype]
     encoder = encoder.to(device).eval()
     todo = [(i, r) for i, r in enumerate(_shard_ranges(total, shard_size))
-            if not all((directory / c / f"{i:05d}.npy").is_file() for c in description["contents"])]
+            if not all(_shard_path(directory, c, i).is_file() for c in description["contents"])]
     done = total - sum(hi - lo for _, (lo, hi) in todo)
     views, patches = len(description["camera_keys"]), encoder.spec.num_patches
     with tqdm(total=total, initial=done, unit="frame", disable=not show_progress, desc="V-JEPA features") as bar:
@@ -189,7 +201,7 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
                     out[content][rows] = value.view(torch.int16).numpy() if dtype == "bfloat16" else value.numpy()
                 bar.update(len(rows))
             for content, array in out.items():
-                _save_atomic(directory / content / f"{shard:05d}.npy", array)
+                _save_atomic(_shard_path(directory, content, shard), array)
     return directory
 
 

@@ -26,9 +26,9 @@ from torch import Tensor, nn
 
 from .action_expert import FlowMatchingActionExpert
 from .configuration_jepawam import JepaWamConfig
-from .feature_cache import CONTENTS, FeatureCache, open_checked
+from .feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
-from .representation import encode_current, joint_target
+from .representation import encode_current, joint_target, warn_if_offset_exceeds_episodes
 from .transition_head import TransitionHead, patch_cosine_distance
 from .vjepa import build_encoder, load_pretrained
 
@@ -119,18 +119,6 @@ def deploy_autocast_dtype(config: JepaWamConfig, device_type: str) -> torch.dtyp
     return getattr(torch, config.dtype)
 
 
-def _warn_if_offset_exceeds_episodes(config: JepaWamConfig, dataset_meta) -> None:
-    episodes = getattr(dataset_meta, "episodes", None)
-    if config.transition_loss_weight <= 0 or episodes is None or len(episodes) == 0:
-        return
-    longest = max(episodes["length"])
-    if config.future_offset >= longest:
-        logger.warning(
-            "`future_offset` δ=%d is not shorter than any episode (longest: %d frames): LeRobot clamps t+δ to "
-            "each episode's last frame, so every target pairs O_t with the final frame. Lower "
-            "`--policy.future_offset` if that is not intended.", config.future_offset, longest)
-
-
 class JepaWamPolicy(PreTrainedPolicy):
     config_class = JepaWamConfig
     name = "jepa_wam"
@@ -147,8 +135,8 @@ class JepaWamPolicy(PreTrainedPolicy):
         # both saved with the weights: a resumed run replays exactly, whatever else the loop draws.
         self.register_buffer("rng_seed", torch.tensor(torch.initial_seed() % 2**62, dtype=torch.long))
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
-        if dataset_meta is not None:
-            _warn_if_offset_exceeds_episodes(config, dataset_meta)
+        if dataset_meta is not None and config.transition_loss_weight > 0:
+            warn_if_offset_exceeds_episodes(config.future_offset, dataset_meta)
         self._dataset_meta = dataset_meta
         if config.compile_model:
             for module in (self.model.encoder, self.model.predictor.llm, self.model.action_expert.model):
@@ -222,16 +210,14 @@ class JepaWamPolicy(PreTrainedPolicy):
         return loss, logs
 
     def _cached_features(self, batch: dict[str, Tensor], with_target: bool) -> tuple[Tensor, Tensor | None]:
-        if "index" not in batch:
-            raise KeyError("`feature_cache` looks frames up by the dataset's global `index`, which this batch lacks: "
-                           "train on the LeRobotDataset the cache was built from, or unset `--policy.feature_cache`")
+        index = frame_index(batch)
         if self._feature_cache is None:
             self._feature_cache = open_checked(self.config.feature_cache, self.model.encoder, self.config.camera_keys,
                                                self.config.future_offset, CONTENTS if with_target else ("current",),
                                                self._dataset_meta)
         device = self.rng_seed.device
-        z_t = self._feature_cache.lookup("current", batch["index"], device)
-        return z_t, self._feature_cache.lookup("target", batch["index"], device) if with_target else None
+        z_t = self._feature_cache.lookup("current", index, device)
+        return z_t, self._feature_cache.lookup("target", index, device) if with_target else None
 
     # --- deployment -----------------------------------------------------------------------------
 

@@ -28,9 +28,9 @@ from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from .configuration_pi05jepa import PI05JepaConfig
-from .feature_cache import FeatureCache, open_checked
+from .feature_cache import FeatureCache, frame_index, open_checked
 from .processor_pi05jepa import future_key
-from .representation import joint_target
+from .representation import joint_target, warn_if_offset_exceeds_episodes
 from .tiny import tiny_pi05
 from .vjepa import VJEPA_PRESETS, VJEPAEncoder, build_encoder, load_pretrained
 
@@ -142,18 +142,6 @@ class PI05JepaPytorch(PI05Pytorch):
         return F.mse_loss(u_t, v_t, reduction="none"), self.spatial_head(future_out)
 
 
-def _warn_if_offset_exceeds_episodes(future_offset: int, dataset_meta) -> None:
-    episodes = getattr(dataset_meta, "episodes", None)
-    if episodes is None or len(episodes) == 0:
-        return
-    longest = max(episodes["length"])
-    if future_offset >= longest:
-        logger.warning(
-            "`future_offset` δ=%d is not shorter than any episode (longest: %d frames): LeRobot clamps t+δ to "
-            "each episode's last frame, so every target pairs O_t with the final frame. Lower "
-            "`--policy.future_offset` if that is not intended.", future_offset, longest)
-
-
 class PI05JepaPolicy(PI05Policy):
     config_class = PI05JepaConfig
     name = "pi05_jepa"
@@ -178,7 +166,7 @@ class PI05JepaPolicy(PI05Policy):
         self._feature_cache: FeatureCache | None = None  # opened on the first training batch
         self.to(config.device)
         if dataset_meta is not None:
-            _warn_if_offset_exceeds_episodes(config.future_offset, dataset_meta)
+            warn_if_offset_exceeds_episodes(config.future_offset, dataset_meta)
             self.teacher(torch.device("cpu" if config.feature_cache else config.device))
         self.reset()
 
@@ -224,16 +212,14 @@ class PI05JepaPolicy(PI05Policy):
         return joint_target(self.teacher(current.device), current, future)
 
     def _cached_target(self, batch: dict[str, Tensor]) -> Tensor:
-        if "index" not in batch:
-            raise KeyError("`feature_cache` looks frames up by the dataset's global `index`, which this batch lacks: "
-                           "train on the LeRobotDataset the cache was built from, or unset `--policy.feature_cache`")
+        index = frame_index(batch)
         device = self.train_step.device
         if self._feature_cache is None:
             self._feature_cache = open_checked(self.config.feature_cache, self.teacher(torch.device("cpu")),
                                                self.config.target_cameras, self.config.future_offset, ("target",),
                                                self._dataset_meta)
             self._teacher = ()  # it was only needed to check the cache's weights hash
-        return self._feature_cache.lookup("target", batch["index"], device)
+        return self._feature_cache.lookup("target", index, device)
 
     def _check_single_frame(self, batch: dict[str, Tensor]) -> None:
         stacked = [key for key in self.config.image_features if key in batch and batch[key].ndim == 5]

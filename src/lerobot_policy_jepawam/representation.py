@@ -5,10 +5,14 @@ visual position n is compared with target token n. They are computed in separate
 from O_t alone (it feeds the action pathway), Y from the 2-frame clip (it is only ever a loss target).
 """
 
+import logging
+
 import torch
 from torch import Tensor
 
 from .vjepa import VJEPAEncoder, preprocess
+
+logger = logging.getLogger(__name__)
 
 
 def _views_first(images: Tensor) -> tuple[int, int]:
@@ -36,3 +40,16 @@ def joint_target(encoder: VJEPAEncoder, current: Tensor, future: Tensor) -> Tens
     size = encoder.spec.img_size
     clip = torch.stack([preprocess(current, size), preprocess(future, size)], dim=3)  # (B, V, 3, 2, S, S)
     return encoder(clip.flatten(0, 1)).reshape(b, v * encoder.spec.num_patches, encoder.embed_dim).detach()
+
+
+def warn_if_offset_exceeds_episodes(future_offset: int, dataset_meta) -> None:
+    """LeRobot clamps t+δ to the episode's last frame; when δ outgrows every episode, each target is (O_t, last)."""
+    episodes = getattr(dataset_meta, "episodes", None)
+    if episodes is None or len(episodes) == 0:
+        return
+    longest = max(episodes["length"])
+    if future_offset >= longest:
+        logger.warning(
+            "`future_offset` δ=%d is not shorter than any episode (longest: %d frames): LeRobot clamps t+δ to "
+            "each episode's last frame, so every target pairs O_t with the final frame. Lower "
+            "`--policy.future_offset` if that is not intended.", future_offset, longest)
