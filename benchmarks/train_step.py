@@ -79,7 +79,7 @@ def run(size: str, workdir: Path, steps: int, warmup: int) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
 
-    from lerobot_policy_jepawam.feature_cache import CONTENTS, build, describe
+    from lerobot_policy_jepawam.feature_cache import CONTENTS, _frame_batches, _Plan, build, describe
     from lerobot_policy_jepawam.modeling_jepawam import camera_frames
     from lerobot_policy_jepawam.tiny import write_tiny_qwen
 
@@ -104,17 +104,12 @@ def run(size: str, workdir: Path, steps: int, warmup: int) -> dict:
 
     live = LeRobotDataset("local/train_step", root=data, delta_timestamps=resolve_delta_timestamps(cfg, meta),
                           return_uint8=True)
-    encoder = policy.model.encoder
-
-    def frame_batches(lo, hi):
-        batch = torch.utils.data.default_collate([live[i] for i in range(lo, hi)])
-        for cam in cameras:
-            batch[cam] = batch[cam].float() / 255.0
-        yield batch["index"], *camera_frames(cfg, preprocessor(batch))
-
+    # What `jepawam-cache` does, with the policy's own (random) encoder instead of a checkpoint's.
+    plan = _Plan(policy.model.encoder, cameras, CONTENTS, lambda batch: camera_frames(cfg, batch))
     start = time.perf_counter()
-    cache = build(root / "cache", describe(encoder, cameras, cfg.future_offset, CONTENTS, meta), encoder,
-                  frame_batches, shard_size=frames, show_progress=False)
+    cache = build(root / "cache", describe(plan.encoder, cameras, cfg.future_offset, CONTENTS, meta), plan.encoder,
+                  _frame_batches(live, preprocessor, plan, batch_size, num_workers=0), shard_size=frames,
+                  show_progress=False)
     build_s = time.perf_counter() - start
 
     on_the_fly = time_steps(policy, preprocessor, live, batch_size, steps, warmup)
