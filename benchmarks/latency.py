@@ -31,10 +31,6 @@ IMAGE_SIZE = 224  # camera frames as fed to every policy; each resizes them itse
 # About the length of pi05's "Task: ..., State: ...;\nAction: " prompt; it attends over all 200 padded positions anyway.
 PI05_PROMPT_TOKENS = 48
 PI05_VOCAB = 257152
-# Qwen/Qwen2.5-0.5B's config.json.
-QWEN25_05B = dict(hidden_size=896, intermediate_size=4864, num_hidden_layers=24, num_attention_heads=14,
-                  num_key_value_heads=2, vocab_size=151936, max_position_embeddings=32768, rope_theta=1e6,
-                  rms_norm_eps=1e-6, tie_word_embeddings=True)
 # Qwen/Qwen3-VL-2B-Instruct's config.json (text: Qwen3-1.7B; vision: 24 x 1024 ViT with DeepStack), written from
 # memory with no hub access; it gives vla_jepa the 2.77B parameters that the project's peers.md notes count.
 QWEN3_VL_2B_TEXT = dict(hidden_size=2048, intermediate_size=6144, num_hidden_layers=28, num_attention_heads=16,
@@ -123,7 +119,7 @@ def _write_qwen25(directory: Path, tiny: bool) -> None:
     from lerobot.policies.vla_jepa.configuration_vla_jepa import VLAJEPAConfig
     from transformers import Qwen2Config, Qwen2Model
 
-    from lerobot_policy_jepawam.tiny import write_tiny_qwen
+    from lerobot_policy_jepawam.tiny import QWEN25_05B, write_tiny_qwen
 
     # One tokenizer serves both Qwens; train it on both prompts so neither falls apart into single bytes.
     vla_prompt = VLAJEPAConfig.prompt_template.format(instruction=TASK, actions="", e_actions="")

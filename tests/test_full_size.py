@@ -10,13 +10,10 @@ from lerobot_policy_jepawam.action_expert import FlowMatchingActionExpert
 from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.predictor import SharedPredictor
 from lerobot_policy_jepawam.representation import encode_current
+from lerobot_policy_jepawam.tiny import QWEN25_05B
 from lerobot_policy_jepawam.transition_head import TransitionHead
 from lerobot_policy_jepawam.vjepa import build_encoder
 
-# Qwen/Qwen2.5-0.5B's config.json.
-QWEN25_05B = dict(hidden_size=896, intermediate_size=4864, num_hidden_layers=24, num_attention_heads=14,
-                  num_key_value_heads=2, vocab_size=151936, max_position_embeddings=32768, rope_theta=1e6,
-                  rms_norm_eps=1e-6, tie_word_embeddings=True)
 
 
 def _count(module) -> float:

@@ -20,6 +20,10 @@ from .predictor import SYSTEM_PROMPT, build_prompt
 from .vjepa import VJEPA_PRESETS, VJEPAEncoder
 
 QWEN_SPECIALS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]
+# Qwen/Qwen2.5-0.5B's config.json: a full-size random trunk for shape checks and timing.
+QWEN25_05B = dict(hidden_size=896, intermediate_size=4864, num_hidden_layers=24, num_attention_heads=14,
+                  num_key_value_heads=2, vocab_size=151936, max_position_embeddings=32768, rope_theta=1e6,
+                  rms_norm_eps=1e-6, tie_word_embeddings=True)
 
 
 def write_tiny_qwen(directory: str | Path, corpus: Iterable[str] = (), hidden_size: int = 64,
