@@ -72,7 +72,7 @@ def test_demos_write_a_lerobot_dataset_with_future_frames(tmp_path):
 
     from lerobot_policy_jepawam.sim.demos import record
 
-    rates = record(["reach", "push"], 2, "local/fetch", tmp_path / "data", image_size=32, video=True)
+    rates = record({"reach": 2, "push": 2}, "local/fetch", tmp_path / "data", image_size=32, video=True)
     assert rates["reach"] == 1.0
     ds = LeRobotDataset("local/fetch", root=tmp_path / "data",
                         delta_timestamps={"observation.images.front": [0, 8 / 25], "action": [0, 1 / 25]})
@@ -83,4 +83,4 @@ def test_demos_write_a_lerobot_dataset_with_future_frames(tmp_path):
     assert item["observation.images.front"].shape == (2, 3, 32, 32)
     assert torch.equal(item["observation.images.front"][0], item["observation.images.front"][1])  # clamped
     with pytest.raises(FileExistsError, match="--overwrite"):
-        record(["reach"], 1, "local/fetch", tmp_path / "data", image_size=32)
+        record({"reach": 1}, "local/fetch", tmp_path / "data", image_size=32)

@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from .sim.config import split_tasks
+from .sim.demos import episodes_per_task, record
 
 REPO_ID = "local/jepawam_fetch"
 IMAGE_SIZE = 96
@@ -33,14 +34,14 @@ QWEN_DIR, VJEPA_FILE = "qwen", "vjepa2_1_tiny.pt"  # under <output_dir>/backbone
 @dataclass
 class Plan:
     tasks: str = "reach,push,pick_place"
-    num_episodes: int = 100  # demonstrations per task
-    steps: int = 900
+    num_episodes: str = "600,100,100"  # demonstrations per task: similar frame counts (a reach is ~3 steps)
+    steps: int = 1500
     batch_size: int = 32
     eval_episodes: int = 20  # per task
     seed: int = 1
 
 
-SMOKE = Plan(num_episodes=2, steps=3, batch_size=4, eval_episodes=2)
+SMOKE = Plan(num_episodes="2", steps=3, batch_size=4, eval_episodes=2)
 
 
 def _run(cmd: list[str], log: Path) -> str:
@@ -116,7 +117,6 @@ def _plot_losses(log: str, path: Path) -> None:
 
 
 def run(out: Path, plan: Plan) -> dict:
-    from .sim.demos import record
     from .sim.fetch_env import TASKS
     from .tiny import write_tiny_qwen, write_tiny_vjepa
 
@@ -127,7 +127,7 @@ def run(out: Path, plan: Plan) -> dict:
     write_tiny_vjepa(backbones / VJEPA_FILE, preset="vit_tiny_96", seed=plan.seed)
 
     data = out / "data"
-    expert = record(split_tasks(plan.tasks), plan.num_episodes, REPO_ID, data, image_size=IMAGE_SIZE, video=False,
+    expert = record(episodes_per_task(split_tasks(plan.tasks), plan.num_episodes), REPO_ID, data, image_size=IMAGE_SIZE, video=False,
                     seed=plan.seed)
 
     # The frozen encoder runs once per frame here instead of twice per sample on every training step.
@@ -171,6 +171,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     plan = SMOKE if args.smoke else Plan()
     plan = Plan(**{k: v if getattr(args, k) is None else getattr(args, k) for k, v in asdict(plan).items()})
+    try:
+        episodes_per_task(split_tasks(plan.tasks), plan.num_episodes)
+    except ValueError as err:
+        parser.error(str(err))
     if args.output_dir.exists() and any(args.output_dir.iterdir()):
         if not args.overwrite:
             parser.error(f"{args.output_dir} already holds a run; pass --overwrite or another --output_dir")

@@ -4,7 +4,10 @@ Demonstrations are DART-style: the env executes the expert action plus Gaussian 
 expert action is recorded, so the data covers the states a slightly wrong policy will visit. Only
 successful rollouts are kept; the success rate of the (noisy) rollouts is printed per task.
 
-    jepawam-demos --env.task=reach,push,pick_place --num_episodes=100 --repo_id=local/fetch --root=DIR
+    jepawam-demos --env.task=reach,push,pick_place --num_episodes=600,100,100 --repo_id=local/fetch --root=DIR
+
+`--num_episodes` is one count for every task or one per task. A reach takes about 3 steps and a push or a
+pick-and-place about 20, so 600,100,100 gives each task a similar share of the frames that training samples.
 """
 
 import argparse
@@ -27,7 +30,18 @@ def dataset_features(image_size: int, video: bool) -> dict:
     }
 
 
-def record(tasks: list[str], num_episodes: int, repo_id: str, root: Path, image_size: int = 128,
+def episodes_per_task(tasks: list[str], num_episodes: str) -> dict[str, int]:
+    """`num_episodes` "100" (every task) or "600,100,100" (one per task, in order) -> {task: rollouts}."""
+    counts = [c.strip() for c in str(num_episodes).split(",")]
+    if len(counts) == 1:
+        counts *= len(tasks)
+    if len(counts) != len(tasks) or not all(c.isdigit() and int(c) > 0 for c in counts):
+        raise ValueError(f"`num_episodes` {num_episodes!r} must be one positive count, or one per task of "
+                         f"{tasks} (e.g. {','.join(['100'] * len(tasks))})")
+    return dict(zip(tasks, map(int, counts), strict=True))
+
+
+def record(episodes: dict[str, int], repo_id: str, root: Path, image_size: int = 128,
            episode_length: int = 50, dart_noise: float = 0.3, video: bool = True, seed: int = 0,
            overwrite: bool = False) -> dict[str, float]:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -43,7 +57,7 @@ def record(tasks: list[str], num_episodes: int, repo_id: str, root: Path, image_
                                     use_videos=video)
     rng = np.random.default_rng(seed)
     rates = {}
-    for task in tasks:
+    for task, num_episodes in episodes.items():
         env = FetchLanguageEnv(task, image_size=image_size, episode_length=episode_length)
         kept = 0
         bar = tqdm(range(num_episodes), desc=f"demos {task}", unit="ep")
@@ -80,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
                         help=f"comma list of {TASK_NAMES}")
     parser.add_argument("--env.image_size", dest="image_size", type=int, default=128)
     parser.add_argument("--env.episode_length", dest="episode_length", type=int, default=50)
-    parser.add_argument("--num_episodes", type=int, default=100, help="rollouts per task")
+    parser.add_argument("--num_episodes", default="100", help="rollouts per task: one count, or one per task")
     parser.add_argument("--repo_id", default="local/jepawam_fetch")
     parser.add_argument("--root", type=Path, required=True)
     parser.add_argument("--dart_noise", type=float, default=0.3, help="std of the executed-action noise")
@@ -93,9 +107,13 @@ def main(argv: list[str] | None = None) -> None:
     unknown = sorted(set(tasks) - set(TASK_NAMES))
     if unknown:
         parser.error(f"unknown --env.task {unknown}; choose from {TASK_NAMES}")
-    rates = record(tasks, args.num_episodes, args.repo_id, args.root, args.image_size, args.episode_length,
+    try:
+        episodes = episodes_per_task(tasks, args.num_episodes)
+    except ValueError as err:
+        parser.error(str(err))
+    rates = record(episodes, args.repo_id, args.root, args.image_size, args.episode_length,
                    args.dart_noise, args.video, args.seed, args.overwrite)
     for task, rate in rates.items():
         print(f"expert success with DART noise {args.dart_noise}: {task} {rate:.0%} "
-              f"({round(rate * args.num_episodes)}/{args.num_episodes} episodes kept)")
+              f"({round(rate * episodes[task])}/{episodes[task]} episodes kept)")
     print(f"dataset written to {args.root}")
