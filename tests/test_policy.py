@@ -220,13 +220,28 @@ def test_cached_condition_keys_values_match_the_plain_euler_loop(make_config):
     torch.testing.assert_close(expert.sample(context, state, noise), x, atol=1e-5, rtol=1e-5)
 
 
-def test_deployment_autocasts_only_on_cuda_and_compiles_only_when_asked(make_config):
+def test_deployment_autocasts_where_half_precision_is_native_and_compiles_only_when_asked(make_config, monkeypatch):
+    from lerobot_policy_jepawam import modeling_jepawam
     from lerobot_policy_jepawam.modeling_jepawam import deploy_autocast_dtype
 
     assert deploy_autocast_dtype(make_config(dtype="bfloat16"), "cuda") is torch.bfloat16
     assert deploy_autocast_dtype(make_config(dtype="float16"), "cuda") is torch.float16
-    assert deploy_autocast_dtype(make_config(dtype="bfloat16"), "cpu") is None
     assert deploy_autocast_dtype(make_config(dtype="float32"), "cuda") is None
+    for native in (True, False):
+        monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype, native=native: native)
+        assert deploy_autocast_dtype(make_config(dtype="bfloat16"), "cpu") is (torch.bfloat16 if native else None)
+    assert deploy_autocast_dtype(make_config(dtype="float32"), "cpu") is None
+
+    obs, noise = observation(make_batch()), torch.randn(2, 4, 4)
+    reference = _policy(make_config).eval().predict_action_chunk(obs, noise=noise)
+    half = _policy(make_config, dtype="bfloat16").eval()
+    for native in (True, False):
+        monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype, native=native: native)
+        actions = half.predict_action_chunk(obs, noise=noise)
+        assert actions.dtype == torch.float32
+        assert torch.equal(actions, reference) is not native  # bf16 rounding shows only where autocast ran
+        torch.testing.assert_close(actions, reference, atol=0.1, rtol=0.1)
+
     compiled = _policy(make_config, compile_model=True)
     blocks = (compiled.model.encoder, compiled.model.predictor.llm, compiled.model.action_expert.model)
     assert all(m._compiled_call_impl is not None for m in blocks)

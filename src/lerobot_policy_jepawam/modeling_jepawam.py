@@ -112,11 +112,24 @@ def camera_frames(config: JepaWamConfig, batch: dict[str, Tensor]) -> tuple[Tens
     return torch.stack(current, 1), (torch.stack(future, 1) if future else None)
 
 
+def cpu_has_native(dtype: torch.dtype) -> bool:
+    """Whether this CPU multiplies `dtype` matrices in hardware (AMX, AVX-512 BF16/FP16): there they run several
+    times faster than fp32; elsewhere emulated half precision is slower than fp32."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    if dtype == torch.bfloat16:
+        return torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    return torch.ops.mkldnn._is_mkldnn_fp16_supported()
+
+
 def deploy_autocast_dtype(config: JepaWamConfig, device_type: str) -> torch.dtype | None:
-    """The autocast dtype of deployment: `dtype` on CUDA; none on CPU, where bf16 matmuls are rarely faster."""
-    if device_type != "cuda" or config.dtype == "float32":
+    """The autocast dtype of deployment: `dtype` on CUDA, and on CPUs that compute in it natively."""
+    if config.dtype == "float32":
         return None
-    return getattr(torch, config.dtype)
+    dtype = getattr(torch, config.dtype)
+    if device_type == "cuda" or (device_type == "cpu" and cpu_has_native(dtype)):
+        return dtype
+    return None
 
 
 class JepaWamPolicy(PreTrainedPolicy):
