@@ -169,7 +169,7 @@ def _observation(cameras, setting: Setting, device: str) -> dict:
     return batch | {"task": [TASK]}
 
 
-def jepa_wam_config(setting: Setting, workdir: Path, tiny: bool, device: str):
+def jepa_wam_config(setting: Setting, workdir: Path, tiny: bool, device: str, dtype: str):
     from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
 
     preset = "tiny" if tiny else ("robotwin" if setting.name == "RoboTwin" else None)
@@ -178,17 +178,29 @@ def jepa_wam_config(setting: Setting, workdir: Path, tiny: bool, device: str):
     inputs, outputs = _features(setting, cameras)
     kwargs = dict(preset=preset, camera_keys=cameras, qwen_model=str(qwen25_dir(workdir, tiny)), vjepa_checkpoint=None,
                   device=device, input_features=inputs, output_features=outputs)
-    return JepaWamConfig(**kwargs)
+    config = JepaWamConfig(**kwargs)
+    config.dtype = dtype  # after the preset, whose float32 (tiny) would otherwise replace a bfloat16 default
+    return config
 
 
-def build_jepa_wam(setting, workdir, tiny, device) -> Case:
+def deployed_autocast(config, device: str):
+    """The autocast that deployed JEPA-WAM runs under (none in fp32, or where half precision is emulated), so that
+    its parts timed alone compute in the same precision."""
+    from lerobot_policy_jepawam.modeling_jepawam import deploy_autocast_dtype
+
+    amp = deploy_autocast_dtype(config, torch.device(device).type)
+    return torch.autocast(torch.device(device).type, dtype=amp, enabled=amp is not None), str(amp or torch.float32).removeprefix("torch.")
+
+
+def build_jepa_wam(setting, workdir, tiny, device, dtype) -> Case:
     from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy
 
-    config = jepa_wam_config(setting, workdir, tiny, device)
+    config = jepa_wam_config(setting, workdir, tiny, device, dtype)
     policy = JepaWamPolicy(config).to(device).eval()
     batch = _observation(config.camera_keys, setting, device)
     prompt_ids, _ = policy.model.predictor.tokenize(batch["task"], torch.device(device))
-    info = {"chunk_size": config.chunk_size, "qwen_tokens": _jepa_wam_tokens(config, prompt_ids.shape[1])}
+    info = {"chunk_size": config.chunk_size, "qwen_tokens": _jepa_wam_tokens(config, prompt_ids.shape[1]),
+            "compute_dtype": deployed_autocast(config, device)[1]}
     return Case(lambda: policy.predict_action_chunk(batch), policy, info)
 
 
@@ -200,22 +212,28 @@ def _jepa_wam_tokens(config, prompt_tokens: int) -> int:
     return prompt_tokens + visual + config.num_action_placeholders
 
 
-def build_vjepa_encoder(setting, workdir, tiny, device) -> Case:
+def build_vjepa_encoder(setting, workdir, tiny, device, dtype) -> Case:
     from lerobot_policy_jepawam.representation import encode_current
     from lerobot_policy_jepawam.vjepa import build_encoder
 
-    config = jepa_wam_config(setting, workdir, tiny, device)
+    config = jepa_wam_config(setting, workdir, tiny, device, dtype)
     encoder = build_encoder(config.vjepa_preset).to(device).eval()
     images = torch.rand(1, len(config.camera_keys), 3, IMAGE_SIZE, IMAGE_SIZE, device=device)
-    return Case(lambda: encode_current(encoder, images), encoder, {"image_size": encoder.spec.img_size})
+    autocast, compute = deployed_autocast(config, device)
+
+    def run():
+        with torch.no_grad(), autocast:
+            return encode_current(encoder, images)
+
+    return Case(run, encoder, {"image_size": encoder.spec.img_size, "compute_dtype": compute})
 
 
-def build_qwen_trunk(setting, workdir, tiny, device) -> Case:
+def build_qwen_trunk(setting, workdir, tiny, device, dtype) -> Case:
     """The deployed Qwen (with its LoRA) over the deployed sequence length, fed embeddings directly."""
     from lerobot_policy_jepawam.predictor import SharedPredictor, load_qwen
     from lerobot_policy_jepawam.vjepa import VJEPA_PRESETS
 
-    config = jepa_wam_config(setting, workdir, tiny, device)
+    config = jepa_wam_config(setting, workdir, tiny, device, dtype)
     spec = VJEPA_PRESETS[config.vjepa_preset]
     llm, tokenizer = load_qwen(config.qwen_model, weights=True)
     predictor = SharedPredictor(config, llm, tokenizer, visual_dim=spec.embed_dim).to(device).eval()
@@ -225,29 +243,33 @@ def build_qwen_trunk(setting, workdir, tiny, device) -> Case:
     mask = torch.ones(1, tokens, dtype=torch.long, device=device)
     positions = torch.arange(tokens, device=device)[None]
 
+    autocast, compute = deployed_autocast(config, device)
+
     def run():
-        with torch.no_grad():
+        with torch.no_grad(), autocast:
             return predictor.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions).last_hidden_state
 
-    return Case(run, predictor, {"qwen_tokens": tokens})
+    return Case(run, predictor, {"qwen_tokens": tokens, "compute_dtype": compute})
 
 
-def build_dit_expert(setting, workdir, tiny, device) -> Case:
+def build_dit_expert(setting, workdir, tiny, device, dtype) -> Case:
     from transformers import AutoConfig
 
     from lerobot_policy_jepawam.action_expert import FlowMatchingActionExpert
 
-    config = jepa_wam_config(setting, workdir, tiny, device)
+    config = jepa_wam_config(setting, workdir, tiny, device, dtype)
     hidden = AutoConfig.from_pretrained(config.qwen_model).hidden_size
     expert = FlowMatchingActionExpert(config, condition_dim=hidden).to(device).eval()
     context = torch.randn(1, config.num_action_placeholders, hidden, device=device)
     state = torch.randn(1, setting.state_dim, device=device)
 
+    autocast, compute = deployed_autocast(config, device)
+
     def run():
-        with torch.no_grad():
+        with torch.no_grad(), autocast:
             return expert.sample(context, state)
 
-    return Case(run, expert, {"euler_steps": config.num_inference_steps})
+    return Case(run, expert, {"euler_steps": config.num_inference_steps, "compute_dtype": compute})
 
 
 def _patch_tiny_pi05() -> None:
@@ -269,14 +291,14 @@ def _patch_tiny_pi05() -> None:
     modeling_pi05.CONFIG_MAPPING = {"paligemma": paligemma, "gemma": CONFIG_MAPPING["gemma"]}
 
 
-def build_pi05(setting, workdir, tiny, device) -> Case:
+def build_pi05(setting, workdir, tiny, device, dtype) -> Case:
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
     if tiny:
         _patch_tiny_pi05()
     inputs, outputs = _features(setting, setting.cameras)
-    config = PI05Config(device=device, dtype="float32", input_features=inputs, output_features=outputs)
+    config = PI05Config(device=device, dtype=dtype, input_features=inputs, output_features=outputs)
     policy = PI05Policy(config)
     if tiny:  # the SigLIP projector is hard-coded to 2048 outputs
         model = policy.model.paligemma_with_expert.paligemma.model
@@ -288,7 +310,7 @@ def build_pi05(setting, workdir, tiny, device) -> Case:
     mask[:, :PI05_PROMPT_TOKENS] = True
     batch |= {OBS_LANGUAGE_TOKENS: tokens, OBS_LANGUAGE_ATTENTION_MASK: mask}
     info = {"chunk_size": config.chunk_size, "euler_steps": config.num_inference_steps,
-            "prompt_tokens": config.tokenizer_max_length}
+            "prompt_tokens": config.tokenizer_max_length, "compute_dtype": dtype}
     return Case(lambda: policy.predict_action_chunk(batch), policy, info)
 
 
@@ -322,7 +344,7 @@ def _random_qwen3_vl(tiny: bool) -> None:
     modeling_vla_jepa.AutoVideoProcessor = VJEPA2Processor
 
 
-def build_vla_jepa(setting, workdir, tiny, device) -> Case:
+def build_vla_jepa(setting, workdir, tiny, device, dtype) -> Case:
     from lerobot.policies.vla_jepa.configuration_vla_jepa import VLAJEPAConfig
     from lerobot.policies.vla_jepa.modeling_vla_jepa import VLAJEPAPolicy
 
@@ -405,7 +427,7 @@ def run_task(task: dict) -> dict:
     if task["model"] == "prepare":
         prepare_backbones(workdir, tiny)
         return {}
-    case = BUILDERS[task["model"]](SETTINGS[task["views"]], workdir, tiny, device)
+    case = BUILDERS[task["model"]](SETTINGS[task["views"]], workdir, tiny, device, task["dtype"])
     return measure(case, device, task["warmup"], task["repeats"])
 
 
@@ -464,14 +486,15 @@ def _cell(row: dict, key: str, fmt: str) -> str:
 
 
 def format_table(header: str, rows: list[dict], summary: dict) -> str:
-    columns = ["model", "views", "median ms", "min-max ms", "x pi05", "GFLOP", "GFLOP/s", "peak RSS MB", "weight MB"]
+    columns = ["model", "views", "compute", "median ms", "min-max ms", "x pi05", "GFLOP", "GFLOP/s", "peak RSS MB",
+               "weight MB"]
     lines = [header, " | ".join(columns)]
     for r in rows:
         if "error" in r:
             lines.append(f"{r['model']} | {r['views']} | unavailable: {r['error']}")
             continue
         lines.append(" | ".join([
-            r["model"], str(r["views"]), _cell(r, "median_ms", ".1f"), f"{r['min_ms']:.1f}-{r['max_ms']:.1f}",
+            r["model"], str(r["views"]), r.get("compute_dtype", "-"), _cell(r, "median_ms", ".1f"), f"{r['min_ms']:.1f}-{r['max_ms']:.1f}",
             _cell(r, "ratio_to_pi05", ".3f"), _cell(r, "gflop", ".4g"), _cell(r, "gflops_per_s", ".4g"),
             _cell(r, "peak_rss_mb", ".0f"), _cell(r, "weight_mb", ".0f"),
         ]))
@@ -496,6 +519,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="timed chunks; on 2 CPU cores a full-size pi05 chunk takes over a minute and the "
                         "default full run about an hour")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"],
+                        help="JEPA-WAM's and pi05's --policy.dtype: bf16 autocast for JEPA-WAM where it is native "
+                        "(CUDA, AMX/AVX-512 BF16 CPUs), bf16 weights for pi05")
     parser.add_argument("--json", type=Path, help="write the rows and ratios here")
     parser.add_argument("--tiny", action="store_true", help="tiny models: validates the script in seconds")
     parser.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "jepawam_latency",
@@ -508,7 +534,7 @@ def main(argv=None) -> None:
     if args.repeats < 1 or args.warmup < 0:
         sys.exit("--repeats must be at least 1 and --warmup at least 0")
     multiprocessing.set_forkserver_preload(["__main__", *PRELOAD])
-    base = dict(workdir=str(args.workdir), tiny=args.tiny, device=args.device)
+    base = dict(workdir=str(args.workdir), tiny=args.tiny, device=args.device, dtype=args.dtype)
     prepared = run_child(base | {"model": "prepare"})
     if "error" in prepared:
         sys.exit(f"could not write the random backbones: {prepared['error']}")
@@ -520,11 +546,12 @@ def main(argv=None) -> None:
             rows.append({"model": model, "views": views, "setting": SETTINGS[views].name} | run_child(task))
             print(f"done: {model}, {views} views, in {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
     summary = add_ratios(rows)
-    header = (f"random initialisation{' (TINY models)' if args.tiny else ''}, batch 1, fp32, torch {torch.__version__},"
+    header = (f"random initialisation{' (TINY models)' if args.tiny else ''}, batch 1, {args.dtype}, "
+              f"torch {torch.__version__},"
               f" device {args.device}, {torch.get_num_threads()} threads, warmup {args.warmup}, repeats {args.repeats}")
     print(format_table(header, rows, summary))
     if args.json:
-        meta = {"header": header, "torch": torch.__version__, "device": args.device,
+        meta = {"header": header, "torch": torch.__version__, "device": args.device, "dtype": args.dtype,
                 "threads": torch.get_num_threads(), "tiny": args.tiny, "random_init": True,
                 "issue_reference_one_core_s": ISSUE_REFERENCE_S}
         args.json.write_text(json.dumps({"meta": meta, "rows": rows, "summary": summary}, indent=2))

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import psutil
 import pytest
+import torch
 
 SCRIPT = Path(__file__).parents[1] / "benchmarks" / "latency.py"
 ROWS = ["jepa_wam", "pi05", "vla_jepa", "jepa_wam.vjepa_encoder", "jepa_wam.qwen_trunk", "jepa_wam.dit_expert"]
@@ -46,6 +47,19 @@ def test_tiny_latency_benchmark(tmp_path):
         summary = report["summary"][str(views)]
         assert summary["sum_of_parts_ms"] == pytest.approx(sum(rows[p, views]["median_ms"] for p in ROWS[3:]))
         assert summary["deployed_over_parts"] > 0
+
+
+def test_tiny_latency_benchmark_in_bf16(tmp_path):
+    from lerobot_policy_jepawam.modeling_jepawam import cpu_has_native
+
+    out_json = tmp_path / "latency.json"
+    _run([sys.executable, str(SCRIPT), "--tiny", "--repeats", "1", "--warmup", "0", "--views", "2", "--dtype",
+          "bfloat16", "--models", "jepa_wam", "pi05", "jepa_wam.dit_expert", "--workdir", str(tmp_path / "backbones"),
+          "--json", str(out_json)], timeout=120)
+    rows = {row["model"]: row for row in json.loads(out_json.read_text())["rows"]}
+    jepa_wam = "bfloat16" if cpu_has_native(torch.bfloat16) else "float32"  # emulated bf16 is not used
+    assert [rows[m]["compute_dtype"] for m in ("jepa_wam", "pi05", "jepa_wam.dit_expert")] == [jepa_wam, "bfloat16",
+                                                                                               jepa_wam]
 
 
 def test_tiny_train_step_benchmark(tmp_path):
