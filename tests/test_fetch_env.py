@@ -72,11 +72,11 @@ def test_demos_write_a_lerobot_dataset_with_future_frames(tmp_path):
 
     from lerobot_policy_jepawam.sim.demos import record
 
-    rates = record({"reach": 2, "push": 2}, "local/fetch", tmp_path / "data", image_size=32, video=True)
+    rates = record({"reach": 3, "push": 2}, "local/fetch", tmp_path / "data", image_size=32, video=True)
     assert rates["reach"] == 1.0
     ds = LeRobotDataset("local/fetch", root=tmp_path / "data",
                         delta_timestamps={"observation.images.front": [0, 8 / 25], "action": [0, 1 / 25]})
-    assert ds.meta.total_episodes == 2 + round(2 * rates["push"])
+    assert ds.meta.total_episodes == 3 + round(2 * rates["push"])
     assert set(ds.meta.tasks.index) == {TASKS["reach"][1], TASKS["push"][1]}
     last = ds.meta.episodes["dataset_to_index"][0] - 1  # last frame of the first episode
     item = ds[int(last)]
@@ -84,3 +84,13 @@ def test_demos_write_a_lerobot_dataset_with_future_frames(tmp_path):
     assert torch.equal(item["observation.images.front"][0], item["observation.images.front"][1])  # clamped
     with pytest.raises(FileExistsError, match="--overwrite"):
         record({"reach": 1}, "local/fetch", tmp_path / "data", image_size=32)
+
+
+def test_demo_counts_are_one_for_all_tasks_or_one_per_task():
+    from lerobot_policy_jepawam.sim.demos import episodes_per_task
+
+    assert episodes_per_task(["reach", "push"], "5") == {"reach": 5, "push": 5}
+    assert episodes_per_task(["reach", "push"], "600, 100") == {"reach": 600, "push": 100}
+    for bad in ("1,2,3", "0", "-1", "ten", "5,"):
+        with pytest.raises(ValueError, match="`num_episodes`"):
+            episodes_per_task(["reach", "push"], bad)
