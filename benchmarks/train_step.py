@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from latency import prepare_backbones, qwen25_dir  # noqa: E402
+from latency import prepare_backbones, qwen25_dir
 
 LIBERO_CAMERAS = ["observation.images.image", "observation.images.image2"]
 # (image size of the camera frames, batch size, policy overrides) per size

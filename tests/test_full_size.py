@@ -15,7 +15,6 @@ from lerobot_policy_jepawam.transition_head import TransitionHead
 from lerobot_policy_jepawam.vjepa import build_encoder
 
 
-
 def _count(module) -> float:
     return sum(p.numel() for p in module.parameters()) / 1e6
 

@@ -13,8 +13,8 @@ from collections import OrderedDict
 from contextlib import contextmanager
 
 import torch
-import torch.nn.functional as F  # noqa: N812
-from lerobot.policies.vla_jepa.action_head import DiT, ActionEncoder
+import torch.nn.functional as F
+from lerobot.policies.vla_jepa.action_head import ActionEncoder, DiT
 from torch import Tensor, nn
 from torch.distributions import Beta
 

@@ -319,9 +319,9 @@ def _parse_and_run():
     @parser.wrap()
     def cache(cfg: CacheConfig) -> None:
         from lerobot.configs.types import FeatureType
-        from lerobot.utils.feature_utils import dataset_to_policy_features
         from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
         from lerobot.policies.factory import make_pre_post_processors
+        from lerobot.utils.feature_utils import dataset_to_policy_features
         from lerobot.utils.utils import init_logging
 
         init_logging()

@@ -8,8 +8,12 @@ weights, so a checkpoint directory alone restores it.
 from typing import Any
 
 import torch
-from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_policy_processor_steps
-from lerobot.processor import make_policy_processor_pipelines
+from lerobot.processor import (
+    PolicyAction,
+    PolicyProcessorPipeline,
+    make_default_policy_processor_steps,
+    make_policy_processor_pipelines,
+)
 
 from .configuration_jepawam import JepaWamConfig
 

@@ -1,7 +1,7 @@
 """Latent transition prediction (paper §3.2): G_phi maps the predictor's hidden states at the visual
 positions back to V-JEPA space, where they are compared patch by patch with the joint target."""
 
-import torch.nn.functional as F  # noqa: N812
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
