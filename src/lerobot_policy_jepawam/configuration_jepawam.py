@@ -51,7 +51,7 @@ PRESETS: dict[str, dict] = {
         "state_dropout": 0.0,  # the gripper position is half of what a reach needs; don't hide it
         "num_future_tokens": 8,
         "chunk_size": 8,
-        "n_action_steps": 4,
+        "n_action_steps": 2,  # re-plan every 2 steps: a reach is over in ~3, so feedback beats open loop
         "future_offset": 8,
         "dtype": "float32",
         "optimizer_lr": 1e-3,

@@ -34,7 +34,7 @@ QWEN_DIR, VJEPA_FILE = "qwen", "vjepa2_1_tiny.pt"  # under <output_dir>/backbone
 @dataclass
 class Plan:
     tasks: str = "reach,push,pick_place"
-    num_episodes: str = "600,100,100"  # demonstrations per task: similar frame counts (a reach is ~3 steps)
+    num_episodes: str = "1200,100,100"  # demonstrations per task: a reach is ~3 steps, a push ~20
     steps: int = 1500
     batch_size: int = 32
     eval_episodes: int = 20  # per task
