@@ -213,3 +213,18 @@ def test_quickstart_smoke_runs_end_to_end(tmp_path):
     proc = subprocess.run([str(BIN / "jepawam-quickstart"), "--smoke", f"--output_dir={out}"],
                           capture_output=True, text=True)
     assert proc.returncode != 0 and "--overwrite" in proc.stderr  # an earlier run is never clobbered silently
+
+
+def test_loss_plot_reads_steps_past_a_thousand(tmp_path, monkeypatch):
+    """lerobot-train logs step 1025 as "step:1K"; the plot places each line by its index instead."""
+    import matplotlib.axes
+
+    from lerobot_policy_jepawam.quickstart import _plot_losses
+
+    log = "".join(f"INFO step:{s if s < 1000 else f'{round(s / 1000)}K'} smpl:1K loss:1.0 "
+                  f"action_loss:{s / 1e4:.4f} transition_loss:0.5\n" for s in range(500, 2001, 500))
+    plotted = []
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", lambda ax, x, y, **kw: plotted.append((list(x), list(y))))
+    _plot_losses(log, 500, tmp_path / "loss.png")
+    assert plotted[0] == ([500, 1000, 1500, 2000], [0.05, 0.1, 0.15, 0.2])
+    assert (tmp_path / "loss.png").stat().st_size > 0

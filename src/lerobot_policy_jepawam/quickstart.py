@@ -93,14 +93,15 @@ def _evaluate(name: str, checkpoint: Path, out: Path, plan: Plan) -> dict[str, f
     return {task: info["per_group"][task]["pc_success"] for task in split_tasks(plan.tasks)}
 
 
-def _plot_losses(log: str, path: Path) -> None:
+def _plot_losses(log: str, log_freq: int, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [(int(m[1]), float(m[2]), float(m[3])) for m in
-            re.finditer(r"step:(\d+)\S* .*?action_loss:([0-9.]+) transition_loss:([0-9.]+)", log)]
+    # The n-th log line is step n * log_freq: the line's own "step:1K" is rounded to thousands.
+    rows = [((n + 1) * log_freq, float(m[1]), float(m[2])) for n, m in
+            enumerate(re.finditer(r"step:\S+ .*?action_loss:([0-9.]+) transition_loss:([0-9.]+)", log))]
     if not rows:
         return
     steps, action, transition = zip(*rows)
@@ -136,12 +137,12 @@ def run(out: Path, plan: Plan) -> dict:
     _run([str(BIN / "jepawam-cache"), *_policy_flags(backbones), *dataset_flags, f"--cache_dir={features}",
           "--batch_size=64", "--num_workers=1"], out / "cache.log")
 
-    train_dir = out / "train"
+    train_dir, log_freq = out / "train", max(1, min(25, plan.steps))
     log = _run([str(BIN / "lerobot-train"), *_policy_flags(backbones), *dataset_flags,
                 f"--policy.feature_cache={features}", f"--steps={plan.steps}", f"--batch_size={plan.batch_size}",
-                f"--save_freq={plan.steps}", f"--log_freq={max(1, min(25, plan.steps))}", "--num_workers=1",
+                f"--save_freq={plan.steps}", f"--log_freq={log_freq}", "--num_workers=1",
                 f"--seed={plan.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
-    _plot_losses(log, out / "training_loss.png")
+    _plot_losses(log, log_freq, out / "training_loss.png")
     trained = train_dir / "checkpoints" / "last" / "pretrained_model"
     untrained = _write_untrained(out / "untrained" / "pretrained_model", backbones, data, plan.seed)
 

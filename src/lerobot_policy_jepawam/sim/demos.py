@@ -4,10 +4,10 @@ Demonstrations are DART-style: the env executes the expert action plus Gaussian 
 expert action is recorded, so the data covers the states a slightly wrong policy will visit. Only
 successful rollouts are kept; the success rate of the (noisy) rollouts is printed per task.
 
-    jepawam-demos --env.task=reach,push,pick_place --num_episodes=600,100,100 --repo_id=local/fetch --root=DIR
+    jepawam-demos --env.task=reach,push,pick_place --num_episodes=1200,100,100 --repo_id=local/fetch --root=DIR
 
-`--num_episodes` is one count for every task or one per task. A reach takes about 3 steps and a push or a
-pick-and-place about 20, so 600,100,100 gives each task a similar share of the frames that training samples.
+`--num_episodes` is one count for every task or one per task. Training samples frames, not episodes, and a reach
+takes about 3 steps where a push or a pick-and-place takes about 20: counts per task set each task's share.
 """
 
 import argparse
@@ -31,7 +31,7 @@ def dataset_features(image_size: int, video: bool) -> dict:
 
 
 def episodes_per_task(tasks: list[str], num_episodes: str) -> dict[str, int]:
-    """`num_episodes` "100" (every task) or "600,100,100" (one per task, in order) -> {task: rollouts}."""
+    """`num_episodes` "100" (every task) or "1200,100,100" (one per task, in order) -> {task: rollouts}."""
     counts = [c.strip() for c in str(num_episodes).split(",")]
     if len(counts) == 1:
         counts *= len(tasks)
