@@ -189,7 +189,8 @@ def deployed_autocast(config, device: str):
     from lerobot_policy_jepawam.modeling_jepawam import deploy_autocast_dtype
 
     amp = deploy_autocast_dtype(config, torch.device(device).type)
-    return torch.autocast(torch.device(device).type, dtype=amp, enabled=amp is not None), str(amp or torch.float32).removeprefix("torch.")
+    compute = str(amp or torch.float32).removeprefix("torch.")
+    return torch.autocast(torch.device(device).type, dtype=amp, enabled=amp is not None), compute
 
 
 def build_jepa_wam(setting, workdir, tiny, device, dtype) -> Case:
@@ -494,8 +495,8 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
             lines.append(f"{r['model']} | {r['views']} | unavailable: {r['error']}")
             continue
         lines.append(" | ".join([
-            r["model"], str(r["views"]), r.get("compute_dtype", "-"), _cell(r, "median_ms", ".1f"), f"{r['min_ms']:.1f}-{r['max_ms']:.1f}",
-            _cell(r, "ratio_to_pi05", ".3f"), _cell(r, "gflop", ".4g"), _cell(r, "gflops_per_s", ".4g"),
+            r["model"], str(r["views"]), r.get("compute_dtype", "-"), _cell(r, "median_ms", ".1f"),
+            f"{r['min_ms']:.1f}-{r['max_ms']:.1f}", _cell(r, "ratio_to_pi05", ".3f"), _cell(r, "gflop", ".4g"), _cell(r, "gflops_per_s", ".4g"),
             _cell(r, "peak_rss_mb", ".0f"), _cell(r, "weight_mb", ".0f"),
         ]))
     lines += sorted({f"{r['model']}: {r['note']}" for r in rows if "note" in r})

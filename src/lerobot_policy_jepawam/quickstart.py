@@ -128,8 +128,8 @@ def run(out: Path, plan: Plan) -> dict:
     write_tiny_vjepa(backbones / VJEPA_FILE, preset="vit_tiny_96", seed=plan.seed)
 
     data = out / "data"
-    expert = record(episodes_per_task(split_tasks(plan.tasks), plan.num_episodes), REPO_ID, data, image_size=IMAGE_SIZE, video=False,
-                    seed=plan.seed)
+    episodes = episodes_per_task(split_tasks(plan.tasks), plan.num_episodes)
+    expert = record(episodes, REPO_ID, data, image_size=IMAGE_SIZE, video=False, seed=plan.seed)
 
     # The frozen encoder runs once per frame here instead of twice per sample on every training step.
     features = out / "features"
