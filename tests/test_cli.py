@@ -223,8 +223,13 @@ def test_loss_plot_reads_steps_past_a_thousand(tmp_path, monkeypatch):
 
     log = "".join(f"INFO step:{s if s < 1000 else f'{round(s / 1000)}K'} smpl:1K loss:1.0 "
                   f"action_loss:{s / 1e4:.4f} transition_loss:0.5\n" for s in range(500, 2001, 500))
-    plotted = []
-    monkeypatch.setattr(matplotlib.axes.Axes, "plot", lambda ax, x, y, **kw: plotted.append((list(x), list(y))))
+    plotted, plot = [], matplotlib.axes.Axes.plot
+
+    def spy(ax, x, y, **kwargs):
+        plotted.append((list(x), list(y)))
+        return plot(ax, x, y, **kwargs)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", spy)
     _plot_losses(log, 500, tmp_path / "loss.png")
     assert plotted[0] == ([500, 1000, 1500, 2000], [0.05, 0.1, 0.15, 0.2])
     assert (tmp_path / "loss.png").stat().st_size > 0
