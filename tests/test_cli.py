@@ -215,6 +215,15 @@ def test_quickstart_smoke_runs_end_to_end(tmp_path):
     assert proc.returncode != 0 and "--overwrite" in proc.stderr  # an earlier run is never clobbered silently
 
 
+def test_quickstart_demo_counts_follow_its_tasks():
+    from lerobot_policy_jepawam.quickstart import DEMOS_PER_TASK, SMOKE, Plan, demos_per_task
+
+    assert demos_per_task(Plan()) == DEMOS_PER_TASK
+    assert demos_per_task(Plan(tasks="push")) == {"push": DEMOS_PER_TASK["push"]}
+    assert demos_per_task(Plan(tasks="reach,push", num_episodes="7")) == {"reach": 7, "push": 7}
+    assert set(demos_per_task(SMOKE).values()) == {2}
+
+
 def test_loss_plot_reads_steps_past_a_thousand(tmp_path, monkeypatch):
     """lerobot-train logs step 1025 as "step:1K"; the plot places each line by its index instead."""
     import matplotlib.axes

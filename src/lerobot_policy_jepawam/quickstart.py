@@ -21,7 +21,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from .sim.config import split_tasks
+from .sim.config import TASK_NAMES, split_tasks
 from .sim.demos import episodes_per_task, record
 
 REPO_ID = "local/jepawam_fetch"
@@ -29,12 +29,14 @@ IMAGE_SIZE = 96
 EVAL_SEED = 1000
 BIN = Path(sys.executable).parent
 QWEN_DIR, VJEPA_FILE = "qwen", "vjepa2_1_tiny.pt"  # under <output_dir>/backbones
+# Training samples frames: a reach is ~3 steps and a push ~20, so reach needs many more demonstrations.
+DEMOS_PER_TASK = {"reach": 1200, "push": 100, "pick_place": 100}
 
 
 @dataclass
 class Plan:
     tasks: str = "reach,push,pick_place"
-    num_episodes: str = "1200,100,100"  # demonstrations per task: a reach is ~3 steps, a push ~20
+    num_episodes: str = ""  # one count, or one per task; empty: DEMOS_PER_TASK
     steps: int = 1500
     batch_size: int = 32
     eval_episodes: int = 20  # per task
@@ -117,6 +119,11 @@ def _plot_losses(log: str, log_freq: int, path: Path) -> None:
     plt.close(fig)
 
 
+def demos_per_task(plan: Plan) -> dict[str, int]:
+    tasks = split_tasks(plan.tasks)
+    return episodes_per_task(tasks, plan.num_episodes or ",".join(str(DEMOS_PER_TASK[t]) for t in tasks))
+
+
 def run(out: Path, plan: Plan) -> dict:
     from .sim.fetch_env import TASKS
     from .tiny import write_tiny_qwen, write_tiny_vjepa
@@ -128,8 +135,8 @@ def run(out: Path, plan: Plan) -> dict:
     write_tiny_vjepa(backbones / VJEPA_FILE, preset="vit_tiny_96", seed=plan.seed)
 
     data = out / "data"
-    episodes = episodes_per_task(split_tasks(plan.tasks), plan.num_episodes)
-    expert = record(episodes, REPO_ID, data, image_size=IMAGE_SIZE, video=False, seed=plan.seed)
+    demos = demos_per_task(plan)
+    expert = record(demos, REPO_ID, data, image_size=IMAGE_SIZE, video=False, seed=plan.seed)
 
     # The frozen encoder runs once per frame here instead of twice per sample on every training step.
     features = out / "features"
@@ -152,8 +159,8 @@ def run(out: Path, plan: Plan) -> dict:
         videos = sorted((out / "eval_trained" / "videos").glob(f"{task}_*/*.mp4"))
         if videos:
             shutil.copy(videos[0], out / f"rollout_{task}.mp4")
-    summary = {"plan": asdict(plan), "expert_success_with_dart_noise": expert, "success_pc": results,
-               "wall_minutes": round((time.time() - start) / 60, 1)}
+    summary = {"plan": asdict(plan), "demos_per_task": demos, "expert_success_with_dart_noise": expert,
+               "success_pc": results, "wall_minutes": round((time.time() - start) / 60, 1)}
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     print(f"\n{'task':<12}{'untrained':>11}{'trained':>9}   ({plan.eval_episodes} episodes each, seed {EVAL_SEED})")
     for task in split_tasks(plan.tasks):
@@ -172,8 +179,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     plan = SMOKE if args.smoke else Plan()
     plan = Plan(**{k: v if getattr(args, k) is None else getattr(args, k) for k, v in asdict(plan).items()})
+    unknown = sorted(set(split_tasks(plan.tasks)) - set(TASK_NAMES))
+    if unknown:
+        parser.error(f"unknown --tasks {unknown}; choose from {TASK_NAMES}")
     try:
-        episodes_per_task(split_tasks(plan.tasks), plan.num_episodes)
+        demos_per_task(plan)
     except ValueError as err:
         parser.error(str(err))
     if args.output_dir.exists() and any(args.output_dir.iterdir()):
