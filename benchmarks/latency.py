@@ -186,11 +186,11 @@ def jepa_wam_config(setting: Setting, workdir: Path, tiny: bool, device: str, dt
 def deployed_autocast(config, device: str):
     """The autocast that deployed JEPA-WAM runs under (none in fp32, or where half precision is emulated), so that
     its parts timed alone compute in the same precision."""
-    from lerobot_policy_jepawam.modeling_jepawam import deploy_autocast_dtype
+    from lerobot_policy_jepawam.modeling_jepawam import deploy_autocast, deploy_autocast_dtype
 
-    amp = deploy_autocast_dtype(config, torch.device(device).type)
-    compute = str(amp or torch.float32).removeprefix("torch.")
-    return torch.autocast(torch.device(device).type, dtype=amp, enabled=amp is not None), compute
+    device_type = torch.device(device).type
+    compute = str(deploy_autocast_dtype(config, device_type) or torch.float32).removeprefix("torch.")
+    return deploy_autocast(config, device_type), compute
 
 
 def build_jepa_wam(setting, workdir, tiny, device, dtype) -> Case:
@@ -496,8 +496,8 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
             continue
         lines.append(" | ".join([
             r["model"], str(r["views"]), r.get("compute_dtype", "-"), _cell(r, "median_ms", ".1f"),
-            f"{r['min_ms']:.1f}-{r['max_ms']:.1f}", _cell(r, "ratio_to_pi05", ".3f"), _cell(r, "gflop", ".4g"), _cell(r, "gflops_per_s", ".4g"),
-            _cell(r, "peak_rss_mb", ".0f"), _cell(r, "weight_mb", ".0f"),
+            f"{r['min_ms']:.1f}-{r['max_ms']:.1f}", _cell(r, "ratio_to_pi05", ".3f"), _cell(r, "gflop", ".4g"),
+            _cell(r, "gflops_per_s", ".4g"), _cell(r, "peak_rss_mb", ".0f"), _cell(r, "weight_mb", ".0f"),
         ]))
     lines += sorted({f"{r['model']}: {r['note']}" for r in rows if "note" in r})
     reference = "; ".join(f"{k}: {v}" for k, v in ISSUE_REFERENCE_S.items())

@@ -132,6 +132,12 @@ def deploy_autocast_dtype(config: JepaWamConfig, device_type: str) -> torch.dtyp
     return None
 
 
+def deploy_autocast(config: JepaWamConfig, device_type: str) -> torch.autocast:
+    """The autocast `predict_action_chunk` runs under (disabled where `deploy_autocast_dtype` is None)."""
+    amp = deploy_autocast_dtype(config, device_type)
+    return torch.autocast(device_type, dtype=amp, enabled=amp is not None)
+
+
 class JepaWamPolicy(PreTrainedPolicy):
     config_class = JepaWamConfig
     name = "jepa_wam"
@@ -238,8 +244,7 @@ class JepaWamPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """(B, chunk_size, action_dim) from the current frames only: no target, no transition head."""
         images, _ = camera_frames(self.config, batch)
-        amp = deploy_autocast_dtype(self.config, self.rng_seed.device.type)
-        with torch.autocast(self.rng_seed.device.type, dtype=amp, enabled=amp is not None):
+        with deploy_autocast(self.config, self.rng_seed.device.type):
             actions = self.model.sample_actions(images, self._state(batch), self._tasks(batch, len(images)), noise)
         return actions.float()
 
