@@ -175,7 +175,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--smoke", action="store_true", help="2 demos per task, 3 steps, 2 eval episodes (CI)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --output_dir")
     for name, default in asdict(Plan()).items():
-        parser.add_argument(f"--{name}", type=type(default), default=None, help=f"default {default or DEMOS_PER_TASK}")
+        shown = DEMOS_PER_TASK if name == "num_episodes" else default
+        parser.add_argument(f"--{name}", type=type(default), default=None, help=f"default {shown}")
     args = parser.parse_args(argv)
     plan = SMOKE if args.smoke else Plan()
     plan = Plan(**{k: v if getattr(args, k) is None else getattr(args, k) for k, v in asdict(plan).items()})
