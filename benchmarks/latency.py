@@ -183,14 +183,15 @@ def jepa_wam_config(setting: Setting, workdir: Path, tiny: bool, device: str, dt
     return config
 
 
-def deployed_autocast(config, device: str):
-    """The autocast that deployed JEPA-WAM runs under (none in fp32, or where half precision is emulated), so that
-    its parts timed alone compute in the same precision."""
-    from lerobot_policy_jepawam.modeling_jepawam import deploy_autocast, deploy_autocast_dtype
+def deployed_precision(config, device: str, module: torch.nn.Module):
+    """What deployed JEPA-WAM does to compute in half precision (nothing in fp32, or where it is emulated), done to
+    one of its parts timed alone: its frozen weights held in bf16, and the autocast to run it under."""
+    from lerobot_policy_jepawam.modeling_jepawam import compute_autocast, compute_dtype, hold_frozen_weights
 
     device_type = torch.device(device).type
-    compute = str(deploy_autocast_dtype(config, device_type) or torch.float32).removeprefix("torch.")
-    return deploy_autocast(config, device_type), compute
+    dtype = compute_dtype(config, device_type)
+    hold_frozen_weights(module, dtype)
+    return compute_autocast(dtype, device_type), str(dtype or torch.float32).removeprefix("torch.")
 
 
 def build_jepa_wam(setting, workdir, tiny, device, dtype) -> Case:
@@ -200,8 +201,9 @@ def build_jepa_wam(setting, workdir, tiny, device, dtype) -> Case:
     policy = JepaWamPolicy(config).to(device).eval()
     batch = _observation(config.camera_keys, setting, device)
     prompt_ids, _ = policy.model.predictor.tokenize(batch["task"], torch.device(device))
+    compute = str(policy.compute_dtype or torch.float32).removeprefix("torch.")
     info = {"chunk_size": config.chunk_size, "qwen_tokens": _jepa_wam_tokens(config, prompt_ids.shape[1]),
-            "compute_dtype": deployed_autocast(config, device)[1]}
+            "compute_dtype": compute}
     return Case(lambda: policy.predict_action_chunk(batch), policy, info)
 
 
@@ -218,9 +220,9 @@ def build_vjepa_encoder(setting, workdir, tiny, device, dtype) -> Case:
     from lerobot_policy_jepawam.vjepa import build_encoder
 
     config = jepa_wam_config(setting, workdir, tiny, device, dtype)
-    encoder = build_encoder(config.vjepa_preset).to(device).eval()
+    encoder = build_encoder(config.vjepa_preset).to(device).eval().requires_grad_(False)  # frozen, as in the policy
     images = torch.rand(1, len(config.camera_keys), 3, IMAGE_SIZE, IMAGE_SIZE, device=device)
-    autocast, compute = deployed_autocast(config, device)
+    autocast, compute = deployed_precision(config, device, encoder)
 
     def run():
         with torch.no_grad(), autocast:
@@ -243,8 +245,7 @@ def build_qwen_trunk(setting, workdir, tiny, device, dtype) -> Case:
     embeds = torch.randn(1, tokens, predictor.hidden_size, device=device)
     mask = torch.ones(1, tokens, dtype=torch.long, device=device)
     positions = torch.arange(tokens, device=device)[None]
-
-    autocast, compute = deployed_autocast(config, device)
+    autocast, compute = deployed_precision(config, device, predictor)
 
     def run():
         with torch.no_grad(), autocast:
@@ -263,8 +264,7 @@ def build_dit_expert(setting, workdir, tiny, device, dtype) -> Case:
     expert = FlowMatchingActionExpert(config, condition_dim=hidden).to(device).eval()
     context = torch.randn(1, config.num_action_placeholders, hidden, device=device)
     state = torch.randn(1, setting.state_dim, device=device)
-
-    autocast, compute = deployed_autocast(config, device)
+    autocast, compute = deployed_precision(config, device, expert)
 
     def run():
         with torch.no_grad(), autocast:

@@ -220,28 +220,63 @@ def test_cached_condition_keys_values_match_the_plain_euler_loop(make_config):
     torch.testing.assert_close(expert.sample(context, state, noise), x, atol=1e-5, rtol=1e-5)
 
 
-def test_deployment_autocasts_where_half_precision_is_native_and_compiles_only_when_asked(make_config, monkeypatch):
+def test_half_precision_only_where_native(make_config, monkeypatch):
     from lerobot_policy_jepawam import modeling_jepawam
-    from lerobot_policy_jepawam.modeling_jepawam import deploy_autocast_dtype
+    from lerobot_policy_jepawam.modeling_jepawam import compute_dtype
 
-    assert deploy_autocast_dtype(make_config(dtype="bfloat16"), "cuda") is torch.bfloat16
-    assert deploy_autocast_dtype(make_config(dtype="float16"), "cuda") is torch.float16
-    assert deploy_autocast_dtype(make_config(dtype="float32"), "cuda") is None
+    assert compute_dtype(make_config(dtype="bfloat16"), "cuda") is torch.bfloat16
+    assert compute_dtype(make_config(dtype="float16"), "cuda") is torch.float16
+    assert compute_dtype(make_config(dtype="float32"), "cuda") is None
     for native in (True, False):
         monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype, native=native: native)
-        assert deploy_autocast_dtype(make_config(dtype="bfloat16"), "cpu") is (torch.bfloat16 if native else None)
-    assert deploy_autocast_dtype(make_config(dtype="float32"), "cpu") is None
+        assert compute_dtype(make_config(dtype="bfloat16"), "cpu") is (torch.bfloat16 if native else None)
+    assert compute_dtype(make_config(dtype="float32"), "cpu") is None
 
-    obs, noise = observation(make_batch()), torch.randn(2, 4, 4)
-    reference = _policy(make_config).eval().predict_action_chunk(obs, noise=noise)
-    half = _policy(make_config, dtype="bfloat16").eval()
+
+def test_bf16_policy_holds_frozen_weights_in_bf16_without_changing_a_result(make_config, monkeypatch, tmp_path):
+    from lerobot_policy_jepawam import modeling_jepawam
+    from lerobot_policy_jepawam.feature_cache import encoder_fingerprint
+
+    obs, noise, batch = observation(make_batch()), torch.randn(2, 4, 4), make_batch()
+    fp32 = _policy(make_config).eval()
+    reference = fp32.predict_action_chunk(obs, noise=noise)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # what autocast alone, over fp32 weights, computes
+        reference_bf16 = fp32.predict_action_chunk(obs, noise=noise)
+        reference_loss = fp32.train().forward(batch)[0]
     for native in (True, False):
         monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype, native=native: native)
-        actions = half.predict_action_chunk(obs, noise=noise)
+        half = _policy(make_config, dtype="bfloat16")
+        half.load_state_dict(fp32.state_dict())
+        actions = half.eval().predict_action_chunk(obs, noise=noise)
         assert actions.dtype == torch.float32
-        assert torch.equal(actions, reference) is not native  # bf16 rounding shows only where autocast ran
-        torch.testing.assert_close(actions, reference, atol=0.1, rtol=0.1)
+        assert torch.equal(actions, reference_bf16 if native else reference)
+        held = torch.bfloat16 if native else torch.float32
+        encoder_block, qwen_layer = half.model.encoder.blocks[0], half.model.predictor.llm.base_model.model.layers[0]
+        assert encoder_block.attn.qkv.weight.dtype == encoder_block.mlp.fc1.bias.dtype == held
+        assert qwen_layer.self_attn.q_proj.base_layer.weight.dtype == qwen_layer.mlp.down_proj.base_layer.weight.dtype == held
+        trained = [p for p in half.parameters() if p.requires_grad]
+        assert trained and all(p.dtype == torch.float32 for p in trained)  # LoRA, projector, head, DiT: fp32 masters
+        for fp32_kept in (encoder_block.norm1.weight, qwen_layer.input_layernorm.weight,
+                          half.model.predictor.llm.get_input_embeddings().weight):
+            assert fp32_kept.dtype == torch.float32
+        assert encoder_fingerprint(half.model.encoder) == encoder_fingerprint(fp32.model.encoder)
+    # The held policy as set up last (native) trains with the same loss, and its checkpoint holds the bf16 weights.
+    monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: True)
+    half = _policy(make_config, dtype="bfloat16")
+    half.load_state_dict(fp32.state_dict())
+    loss, _ = half.train().forward(batch)
+    assert torch.equal(loss, reference_loss)
+    loss.backward()
+    assert all(p.grad is not None for p in half.parameters() if p.requires_grad)
+    half.save_pretrained(tmp_path / "ckpt")
+    monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: False)
+    loaded = JepaWamPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.compute_dtype is None and all(p.dtype == torch.float32 for p in loaded.parameters())
+    weight = "model.encoder.blocks.0.attn.qkv.weight"
+    assert torch.equal(loaded.state_dict()[weight], half.state_dict()[weight].float())
 
+
+def test_compiles_only_when_asked(make_config):
     compiled = _policy(make_config, compile_model=True)
     blocks = (compiled.model.encoder, compiled.model.predictor.llm, compiled.model.action_expert.model)
     assert all(m._compiled_call_impl is not None for m in blocks)

@@ -126,9 +126,10 @@ class JepaWamConfig(PreTrainedConfig):
     # Training only: deployment always encodes the live camera frames.
     feature_cache: str | None = None
 
-    # Training (paper appendix A.3). `dtype` sets lerobot-train's mixed precision, and deployment
-    # (`predict_action_chunk`) runs under autocast to it on CUDA and on CPUs with native bf16/fp16 matmuls
-    # (AMX, AVX-512 BF16); float32 turns both off.
+    # Training (paper appendix A.3). `dtype` sets lerobot-train's mixed precision; training and deployment run
+    # under autocast to it on CUDA and on CPUs with native bf16/fp16 matmuls (AMX, AVX-512 BF16), where in bf16
+    # the frozen layers' weights are also stored in bf16 (`modeling_jepawam.hold_frozen_weights`); float32
+    # turns all of it off.
     dtype: str = "bfloat16"
     # torch.compile the encoder, Qwen and the DiT (on their first call; training and deployment alike).
     compile_model: bool = False

@@ -33,17 +33,18 @@ from .vjepa import PREPROCESSING, VJEPAEncoder
 
 logger = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the weights hash rounds to bf16
 CONTENTS = ("current", "target")
 DTYPES = {"float16": (torch.float16, np.float16), "bfloat16": (torch.bfloat16, np.int16)}  # numpy has no bf16: bits
 
 
 def encoder_fingerprint(encoder: VJEPAEncoder) -> str:
-    """sha256 of the encoder's weights: names the features, whatever file or seed the weights came from."""
+    """sha256 of the encoder's weights rounded to bf16: names the features, whatever file or seed the weights came
+    from, and whether the policy holds them in fp32 or in bf16 (`modeling_jepawam.hold_frozen_weights`)."""
     digest = hashlib.sha256()
     for name, tensor in sorted(encoder.state_dict().items()):
         digest.update(name.encode())
-        digest.update(tensor.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
+        digest.update(tensor.detach().to("cpu", torch.bfloat16).view(torch.int16).contiguous().numpy().tobytes())
     return digest.hexdigest()
 
 

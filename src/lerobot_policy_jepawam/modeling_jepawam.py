@@ -13,7 +13,7 @@ One batch, top to bottom (`JepaWamModel.encode`, then `JepaWamModel.forward`):
 
 import logging
 from collections import deque
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import torch
@@ -122,8 +122,9 @@ def cpu_has_native(dtype: torch.dtype) -> bool:
     return torch.ops.mkldnn._is_mkldnn_fp16_supported()
 
 
-def deploy_autocast_dtype(config: JepaWamConfig, device_type: str) -> torch.dtype | None:
-    """The autocast dtype of deployment: `dtype` on CUDA, and on CPUs that compute in it natively."""
+def compute_dtype(config: JepaWamConfig, device_type: str) -> torch.dtype | None:
+    """The half precision the policy computes in: `dtype` on CUDA and on CPUs that compute in it natively; None
+    means fp32 (and leaves any autocast of the caller's, e.g. lerobot-train's, in charge)."""
     if config.dtype == "float32":
         return None
     dtype = getattr(torch, config.dtype)
@@ -132,10 +133,21 @@ def deploy_autocast_dtype(config: JepaWamConfig, device_type: str) -> torch.dtyp
     return None
 
 
-def deploy_autocast(config: JepaWamConfig, device_type: str) -> torch.autocast:
-    """The autocast `predict_action_chunk` runs under (disabled where `deploy_autocast_dtype` is None)."""
-    amp = deploy_autocast_dtype(config, device_type)
-    return torch.autocast(device_type, dtype=amp, enabled=amp is not None)
+def compute_autocast(dtype: torch.dtype | None, device_type: str):
+    return nullcontext() if dtype is None else torch.autocast(device_type, dtype=dtype)
+
+
+def hold_frozen_weights(module: nn.Module, dtype: torch.dtype | None) -> None:
+    """Where the policy computes in bf16, store the weights of its frozen Linear/Conv layers (V-JEPA, Qwen's base
+    under LoRA) in bf16. Autocast rounds them to bf16 on every call anyway, so no result changes; what goes is that
+    per-call cast and half of their memory. Norms, embeddings and trained weights stay fp32. Only bf16: a weight
+    held in it equals its fp32 original as the feature cache's fingerprint rounds it (`encoder_fingerprint`)."""
+    if dtype is not torch.bfloat16:
+        return
+    for layer in module.modules():
+        own = list(layer.parameters(recurse=False))
+        if isinstance(layer, (nn.Linear, nn.Conv2d, nn.Conv3d)) and own and not any(p.requires_grad for p in own):
+            layer.to(dtype)
 
 
 class JepaWamPolicy(PreTrainedPolicy):
@@ -157,6 +169,9 @@ class JepaWamPolicy(PreTrainedPolicy):
         if dataset_meta is not None and config.transition_loss_weight > 0:
             warn_if_offset_exceeds_episodes(config.future_offset, dataset_meta)
         self._dataset_meta = dataset_meta
+        # Decided once, for the device lerobot places the policy on (`config.device`).
+        self.compute_dtype = compute_dtype(config, torch.device(config.device).type)
+        hold_frozen_weights(self.model, self.compute_dtype)
         if config.compile_model:
             for module in (self.model.encoder, self.model.predictor.llm, self.model.action_expert.model):
                 module.compile()  # in place: the state dict keeps its keys
@@ -203,8 +218,11 @@ class JepaWamPolicy(PreTrainedPolicy):
             torch.manual_seed(seed)
             yield
 
+    def _autocast(self):
+        return compute_autocast(self.compute_dtype, self.rng_seed.device.type)
+
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        with self._step_rng():
+        with self._step_rng(), self._autocast():
             return self._forward(batch)
 
     def _forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
@@ -244,7 +262,7 @@ class JepaWamPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """(B, chunk_size, action_dim) from the current frames only: no target, no transition head."""
         images, _ = camera_frames(self.config, batch)
-        with deploy_autocast(self.config, self.rng_seed.device.type):
+        with self._autocast():
             actions = self.model.sample_actions(images, self._state(batch), self._tasks(batch, len(images)), noise)
         return actions.float()
 
