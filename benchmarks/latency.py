@@ -2,7 +2,8 @@
 
     PYTHONPATH=src python benchmarks/latency.py --views 2 3 --warmup 1 --repeats 3 --json latency.json
 
-All weights are random (no hub download); each model runs in a fresh process, so each peak RSS is its own.
+All weights are random (no hub download); each model runs in a fresh process, so each peak RSS is its own: the
+peak while running chunks (the high-water mark restarts once the model is built) and, apart, the peak of building it.
 `--tiny` runs the same path on tiny models in seconds (tests/test_benchmarks.py): it checks plumbing, not speed.
 """
 
@@ -385,6 +386,16 @@ def _peak_rss_mb() -> float:
     return int(next(line for line in status.splitlines() if line.startswith("VmHWM:")).split()[1]) / 1024
 
 
+def _reset_peak_rss() -> bool:
+    """Restart VmHWM from the current RSS (Linux >= 4.0), so that the peak measured next is the running model's
+    and not the one reached while building it."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return False
+    return True
+
+
 def _weight_mb(module: torch.nn.Module) -> float:
     tensors = [*module.parameters(), *module.buffers()]
     return sum(t.numel() * t.element_size() for t in tensors) / 2**20
@@ -396,12 +407,20 @@ def _sdpa_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kw
     return 2 * b * h * s_q * key_shape[-2] * (d_q + value_shape[-1])
 
 
+def _sdpa_backward_flops(grad_out_shape, query_shape, key_shape, value_shape, *args, **kwargs) -> int:
+    """dQ, dK, dV and dP: twice the forward's matmuls (the recomputed scores not counted)."""
+    return 2 * _sdpa_flops(query_shape, key_shape, value_shape)
+
+
 # PyTorch counts SDPA only on its GPU kernels; on CPU, JEPA-WAM's and vla_jepa's attention would count as free
 # while pi05's eager attention (plain matmuls) would not.
-SDPA_FLOPS = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _sdpa_flops}
+SDPA_FLOPS = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _sdpa_flops,
+              torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: _sdpa_backward_flops}
 
 
 def measure(case: Case, device: str, warmup: int, repeats: int) -> dict:
+    build_peak = _peak_rss_mb()
+    since_build = _reset_peak_rss()
     with FlopCounterMode(display=False, custom_mapping=SDPA_FLOPS) as counter:
         case.run()
     for _ in range(warmup):
@@ -416,7 +435,8 @@ def measure(case: Case, device: str, warmup: int, repeats: int) -> dict:
     median, flops = statistics.median(times), counter.get_total_flops()
     result = {"median_ms": median, "min_ms": min(times), "max_ms": max(times), "times_ms": times,
               "gflop": flops / 1e9, "gflops_per_s": flops / 1e9 / (median / 1e3), "weight_mb": _weight_mb(case.module),
-              "peak_rss_mb": _peak_rss_mb(), "threads": torch.get_num_threads(), **case.info}
+              "peak_rss_mb": _peak_rss_mb(), "peak_rss_since": "built" if since_build else "start",
+              "build_peak_rss_mb": build_peak, "threads": torch.get_num_threads(), **case.info}
     if device.startswith("cuda"):
         result["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
     return result
@@ -488,7 +508,7 @@ def _cell(row: dict, key: str, fmt: str) -> str:
 
 def format_table(header: str, rows: list[dict], summary: dict) -> str:
     columns = ["model", "views", "compute", "median ms", "min-max ms", "x pi05", "GFLOP", "GFLOP/s", "peak RSS MB",
-               "weight MB"]
+               "build peak MB", "weight MB"]
     lines = [header, " | ".join(columns)]
     for r in rows:
         if "error" in r:
@@ -497,7 +517,8 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
         lines.append(" | ".join([
             r["model"], str(r["views"]), r.get("compute_dtype", "-"), _cell(r, "median_ms", ".1f"),
             f"{r['min_ms']:.1f}-{r['max_ms']:.1f}", _cell(r, "ratio_to_pi05", ".3f"), _cell(r, "gflop", ".4g"),
-            _cell(r, "gflops_per_s", ".4g"), _cell(r, "peak_rss_mb", ".0f"), _cell(r, "weight_mb", ".0f"),
+            _cell(r, "gflops_per_s", ".4g"), _cell(r, "peak_rss_mb", ".0f"), _cell(r, "build_peak_rss_mb", ".0f"),
+            _cell(r, "weight_mb", ".0f"),
         ]))
     lines += sorted({f"{r['model']}: {r['note']}" for r in rows if "note" in r})
     reference = "; ".join(f"{k}: {v}" for k, v in ISSUE_REFERENCE_S.items())
@@ -521,8 +542,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "default full run about an hour")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"],
-                        help="JEPA-WAM's and pi05's --policy.dtype: bf16 autocast for JEPA-WAM where it is native "
-                        "(CUDA, AMX/AVX-512 BF16 CPUs), bf16 weights for pi05")
+                        help="JEPA-WAM's and pi05's --policy.dtype: for JEPA-WAM, where bf16 is native (CUDA, "
+                        "AMX/AVX-512 BF16 CPUs), bf16 autocast and its frozen weights held in bf16; bf16 weights "
+                        "for pi05")
     parser.add_argument("--json", type=Path, help="write the rows and ratios here")
     parser.add_argument("--tiny", action="store_true", help="tiny models: validates the script in seconds")
     parser.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "jepawam_latency",

@@ -22,7 +22,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from latency import prepare_backbones, qwen25_dir
+from latency import SDPA_FLOPS, prepare_backbones, qwen25_dir
+from torch.utils.flop_counter import FlopCounterMode
 
 LIBERO_CAMERAS = ["observation.images.image", "observation.images.image2"]
 # (image size of the camera frames, batch size, policy overrides) per size
@@ -56,25 +57,33 @@ def write_dataset(root: Path, cameras: list[str], image_size: int, frames: int) 
     return root
 
 
-def time_steps(policy, preprocessor, dataset, batch_size: int, steps: int, warmup: int) -> list[float]:
-    """Seconds per optimizer step, over the same frames in the same order for every call."""
+def time_steps(policy, preprocessor, dataset, batch_size: int, steps: int, warmup: int) -> tuple[list[float], float]:
+    """Seconds per optimizer step over the same frames in the same order for every call, and the forward and
+    backward FLOPs of one step (counted on an extra, untimed first batch)."""
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0, drop_last=True)
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-5)
     batches, times = iter(loader), []
-    for _ in range(warmup + steps):
-        start = time.perf_counter()
+
+    def step():
         batch = next(batches)
         for cam in policy.config.camera_keys:  # as lerobot-train converts them
             batch[cam] = batch[cam].float() / 255.0
         loss, _ = policy.forward(preprocessor(batch))
         loss.backward()
+
+    with FlopCounterMode(display=False, custom_mapping=SDPA_FLOPS) as counter:
+        step()
+    optimizer.zero_grad(set_to_none=True)
+    for _ in range(warmup + steps):
+        start = time.perf_counter()
+        step()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         times.append(time.perf_counter() - start)
-    return times[warmup:]
+    return times[warmup:], counter.get_total_flops()
 
 
-def run(size: str, workdir: Path, steps: int, warmup: int) -> dict:
+def run(size: str, workdir: Path, steps: int, warmup: int, dtype: str) -> dict:
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
@@ -86,7 +95,7 @@ def run(size: str, workdir: Path, steps: int, warmup: int) -> dict:
     image_size, batch_size, overrides = SIZES[size]
     overrides = {"camera_keys": LIBERO_CAMERAS} | overrides
     cameras = overrides["camera_keys"]
-    frames = batch_size * (steps + warmup)
+    frames = batch_size * (1 + warmup + steps)
     root = Path(tempfile.mkdtemp(dir=workdir, prefix=f"train_step_{size}_"))
     data = write_dataset(root / "data", cameras, image_size, frames)
     if size == "full":
@@ -96,7 +105,8 @@ def run(size: str, workdir: Path, steps: int, warmup: int) -> dict:
         qwen = write_tiny_qwen(root / "qwen", corpus=["put the black bowl on the plate"],  # as the quickstart's
                                hidden_size=128 if size == "quickstart" else 64, init_std=0.3)
     cfg = make_policy_config("jepa_wam", qwen_model=str(qwen), vjepa_checkpoint=None, device="cpu",
-                             dtype="float32", **overrides)
+                             **overrides)
+    cfg.dtype = dtype  # after the preset, whose float32 (quickstart) would otherwise replace a bfloat16 default
     meta = LeRobotDataset("local/train_step", root=data).meta
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=meta).train()
@@ -118,11 +128,15 @@ def run(size: str, workdir: Path, steps: int, warmup: int) -> dict:
                                  delta_timestamps=resolve_delta_timestamps(cfg, meta), return_uint8=True)
     cached = time_steps(policy, preprocessor, cached_data, batch_size, steps, warmup)
     row = {"size": size, "batch_size": batch_size, "steps": steps, "threads": torch.get_num_threads(),
+           "compute_dtype": str(policy.compute_dtype or torch.float32).removeprefix("torch."),
            "cache_build_s_per_frame": build_s / frames}
-    for name, times in (("on_the_fly", on_the_fly), ("cached", cached)):
+    for name, (times, flops) in (("on_the_fly", on_the_fly), ("cached", cached)):
         median = statistics.median(times)
-        row[name] = {"median_s": median, "min_s": min(times), "max_s": max(times), "samples_per_s": batch_size / median}
+        row[name] = {"median_s": median, "min_s": min(times), "max_s": max(times), "samples_per_s": batch_size / median,
+                     "gflop": flops / 1e9}
     row["ratio"] = row["cached"]["median_s"] / row["on_the_fly"]["median_s"]
+    # What the cache can save at most, if both steps ran at the same FLOP/s.
+    row["flop_ratio"] = row["cached"]["gflop"] / row["on_the_fly"]["gflop"]
     return row
 
 
@@ -131,19 +145,22 @@ def main(argv=None) -> None:
     parser.add_argument("--size", nargs="+", choices=list(SIZES), default=["quickstart", "full"])
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32",
+                        help="--policy.dtype: bf16 autocast (and frozen weights held in bf16) where it is native")
     parser.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "jepawam_latency")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     args.workdir.mkdir(parents=True, exist_ok=True)
-    rows = [run(size, args.workdir, args.steps, args.warmup) for size in args.size]
+    rows = [run(size, args.workdir, args.steps, args.warmup, args.dtype) for size in args.size]
     print(f"JEPA-WAM training step, random initialisation, CPU, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads; target: cached <= 0.6x on the fly")
-    print(f"{'size':<11}{'batch':>6}{'on the fly s':>14}{'cached s':>10}{'ratio':>7}{'samples/s fly':>15}"
-          f"{'cached':>8}{'cache build s/frame':>21}")
+          f"{torch.get_num_threads()} threads, computing in {rows[0]['compute_dtype']}; target: cached <= 0.6x on the fly")
+    print(f"{'size':<11}{'batch':>6}{'on the fly s':>14}{'cached s':>10}{'ratio':>7}{'GFLOP fly':>11}{'cached':>8}"
+          f"{'FLOP ratio':>12}{'samples/s fly':>15}{'cached':>8}{'cache build s/frame':>21}")
     for r in rows:
-        print(f"{r['size']:<11}{r['batch_size']:>6}{r['on_the_fly']['median_s']:>14.3f}{r['cached']['median_s']:>10.3f}"
-              f"{r['ratio']:>7.2f}{r['on_the_fly']['samples_per_s']:>15.2f}{r['cached']['samples_per_s']:>8.2f}"
-              f"{r['cache_build_s_per_frame']:>21.3f}")
+        fly, cached = r["on_the_fly"], r["cached"]
+        print(f"{r['size']:<11}{r['batch_size']:>6}{fly['median_s']:>14.3f}{cached['median_s']:>10.3f}{r['ratio']:>7.2f}"
+              f"{fly['gflop']:>11.0f}{cached['gflop']:>8.0f}{r['flop_ratio']:>12.2f}{fly['samples_per_s']:>15.2f}"
+              f"{cached['samples_per_s']:>8.2f}{r['cache_build_s_per_frame']:>21.3f}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
 

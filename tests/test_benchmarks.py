@@ -42,6 +42,7 @@ def test_tiny_latency_benchmark(tmp_path):
     for name, row in rows.items():
         assert "error" not in row, f"{name}: {row.get('error')}"
         assert row["median_ms"] > 0 and row["gflop"] > 0 and row["peak_rss_mb"] > 0 and row["weight_mb"] > 0
+        assert row["peak_rss_since"] == "built" and row["build_peak_rss_mb"] > 0  # Linux resets the high-water mark
     for views in (2, 3):
         assert rows["pi05", views]["ratio_to_pi05"] == pytest.approx(1.0)
         summary = report["summary"][str(views)]
@@ -70,3 +71,5 @@ def test_tiny_train_step_benchmark(tmp_path):
     assert "random initialisation" in log and row["size"] == "tiny"
     assert row["on_the_fly"]["median_s"] > 0 and row["cached"]["median_s"] > 0 and row["cache_build_s_per_frame"] > 0
     assert row["ratio"] == pytest.approx(row["cached"]["median_s"] / row["on_the_fly"]["median_s"])
+    assert row["on_the_fly"]["gflop"] > row["cached"]["gflop"] > 0  # the cache removes the V-JEPA passes
+    assert row["flop_ratio"] == pytest.approx(row["cached"]["gflop"] / row["on_the_fly"]["gflop"])

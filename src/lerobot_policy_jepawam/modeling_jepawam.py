@@ -38,9 +38,12 @@ QWEN_SUBDIR = "qwen"  # Qwen config + tokenizer saved beside model.safetensors
 
 
 class JepaWamModel(nn.Module):
-    def __init__(self, config: JepaWamConfig, from_checkpoint_dir: str | None = None):
+    def __init__(self, config: JepaWamConfig, from_checkpoint_dir: str | None = None,
+                 compute: torch.dtype | None = None):
         """Backbones load their pretrained weights here unless the whole model is about to be restored
-        from a JEPA-WAM checkpoint (`from_checkpoint_dir`), which then needs no hub or V-JEPA file."""
+        from a JEPA-WAM checkpoint (`from_checkpoint_dir`), which then needs no hub or V-JEPA file. Each backbone's
+        frozen weights are held in `compute` precision as soon as it is built (`hold_frozen_weights`), so that
+        loading never has the whole model in fp32 at once."""
         super().__init__()
         self.encoder = build_encoder(config.vjepa_preset)
         if from_checkpoint_dir is None and config.vjepa_checkpoint:
@@ -49,6 +52,7 @@ class JepaWamModel(nn.Module):
             logger.warning("`vjepa_checkpoint` is unset: the frozen V-JEPA encoder keeps its random weights.")
         self.encoder.requires_grad_(False)
         self.encoder.eval()
+        hold_frozen_weights(self.encoder, compute)
 
         if from_checkpoint_dir is None:
             llm, tokenizer = load_qwen(config.qwen_model, weights=True)
@@ -56,6 +60,7 @@ class JepaWamModel(nn.Module):
             llm, tokenizer = load_qwen(from_checkpoint_dir, weights=False)
         self.predictor = SharedPredictor(config, llm, tokenizer, visual_dim=self.encoder.embed_dim,
                                          load_vlm=from_checkpoint_dir is None)
+        hold_frozen_weights(self.predictor, compute)
         d_llm = self.predictor.hidden_size
         self.transition_head = TransitionHead(d_llm, config.transition_hidden_dim, self.encoder.embed_dim)
         self.action_expert = FlowMatchingActionExpert(config, condition_dim=d_llm)
@@ -161,7 +166,9 @@ class JepaWamPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        self.model = JepaWamModel(config, from_checkpoint_dir)
+        # Decided once, for the device lerobot places the policy on (`config.device`).
+        self.compute_dtype = compute_dtype(config, torch.device(config.device).type)
+        self.model = JepaWamModel(config, from_checkpoint_dir, self.compute_dtype)
         # Training noise, flow times and dropout are drawn from a stream seeded by (run seed, step, rank),
         # both saved with the weights: a resumed run replays exactly, whatever else the loop draws.
         self.register_buffer("rng_seed", torch.tensor(torch.initial_seed() % 2**62, dtype=torch.long))
@@ -169,9 +176,6 @@ class JepaWamPolicy(PreTrainedPolicy):
         if dataset_meta is not None and config.transition_loss_weight > 0:
             warn_if_offset_exceeds_episodes(config.future_offset, dataset_meta)
         self._dataset_meta = dataset_meta
-        # Decided once, for the device lerobot places the policy on (`config.device`).
-        self.compute_dtype = compute_dtype(config, torch.device(config.device).type)
-        hold_frozen_weights(self.model, self.compute_dtype)
         if config.compile_model:
             for module in (self.model.encoder, self.model.predictor.llm, self.model.action_expert.model):
                 module.compile()  # in place: the state dict keeps its keys
