@@ -379,11 +379,11 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def _peak_rss_mb() -> float:
-    # VmHWM is this process's own high-water mark, starting from the imports it was forked with (Linux only, as
-    # the forkserver is Unix only).
+def _rss_mb(field: str = "VmHWM") -> float:
+    # VmHWM is this process's own high-water mark, starting from the imports it was forked with, VmRSS its current
+    # size (Linux only, as the forkserver is Unix only).
     status = Path("/proc/self/status").read_text()
-    return int(next(line for line in status.splitlines() if line.startswith("VmHWM:")).split()[1]) / 1024
+    return int(next(line for line in status.splitlines() if line.startswith(f"{field}:")).split()[1]) / 1024
 
 
 def _reset_peak_rss() -> bool:
@@ -418,8 +418,8 @@ SDPA_FLOPS = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _sdpa_
               torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: _sdpa_backward_flops}
 
 
-def measure(case: Case, device: str, warmup: int, repeats: int) -> dict:
-    build_peak = _peak_rss_mb()
+def measure(case: Case, device: str, warmup: int, repeats: int, start_rss: float) -> dict:
+    build_peak = _rss_mb()
     since_build = _reset_peak_rss()
     with FlopCounterMode(display=False, custom_mapping=SDPA_FLOPS) as counter:
         case.run()
@@ -435,8 +435,8 @@ def measure(case: Case, device: str, warmup: int, repeats: int) -> dict:
     median, flops = statistics.median(times), counter.get_total_flops()
     result = {"median_ms": median, "min_ms": min(times), "max_ms": max(times), "times_ms": times,
               "gflop": flops / 1e9, "gflops_per_s": flops / 1e9 / (median / 1e3), "weight_mb": _weight_mb(case.module),
-              "peak_rss_mb": _peak_rss_mb(), "peak_rss_since": "built" if since_build else "start",
-              "build_peak_rss_mb": build_peak, "threads": torch.get_num_threads(), **case.info}
+              "peak_rss_mb": _rss_mb(), "peak_rss_since": "built" if since_build else "start",
+              "build_peak_rss_mb": build_peak, "start_rss_mb": start_rss, "threads": torch.get_num_threads(), **case.info}
     if device.startswith("cuda"):
         result["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
     return result
@@ -448,8 +448,9 @@ def run_task(task: dict) -> dict:
     if task["model"] == "prepare":
         prepare_backbones(workdir, tiny)
         return {}
+    start_rss = _rss_mb("VmRSS")  # the interpreter and the libraries, before any model
     case = BUILDERS[task["model"]](SETTINGS[task["views"]], workdir, tiny, device, task["dtype"])
-    return measure(case, device, task["warmup"], task["repeats"])
+    return measure(case, device, task["warmup"], task["repeats"], start_rss)
 
 
 def _child(conn, task: dict) -> None:
@@ -497,7 +498,9 @@ def add_ratios(rows: list[dict]) -> dict:
             total = sum(p["median_ms"] for p in parts)
             summary[views] = {"sum_of_parts_ms": total, "deployed_over_parts": deployed["median_ms"] / total,
                               "deployed_over_pi05": deployed.get("ratio_to_pi05"),
-                              "rss_over_weights": deployed["peak_rss_mb"] / deployed["weight_mb"]}
+                              "rss_over_weights": deployed["peak_rss_mb"] / deployed["weight_mb"],
+                              "rss_over_weights_without_libraries":
+                                  (deployed["peak_rss_mb"] - deployed["start_rss_mb"]) / deployed["weight_mb"]}
     return summary
 
 
@@ -528,7 +531,8 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
         target = " (target <= 0.47)" if views == 2 else ""
         lines.append(f"{views} views: jepa_wam / pi05 = {pi05}{target}; "
                      f"jepa_wam / sum of parts ({s['sum_of_parts_ms']:.1f} ms) = {s['deployed_over_parts']:.3f} "
-                     f"(target <= 0.95); peak RSS / weights = {s['rss_over_weights']:.2f} (target <= 1.2)")
+                     f"(target <= 0.95); peak RSS / weights = {s['rss_over_weights']:.2f} (target <= 1.2; "
+                     f"{s['rss_over_weights_without_libraries']:.2f} without the RSS of the libraries before building)")
     return "\n".join(lines)
 
 

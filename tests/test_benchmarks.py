@@ -43,11 +43,13 @@ def test_tiny_latency_benchmark(tmp_path):
         assert "error" not in row, f"{name}: {row.get('error')}"
         assert row["median_ms"] > 0 and row["gflop"] > 0 and row["peak_rss_mb"] > 0 and row["weight_mb"] > 0
         assert row["peak_rss_since"] == "built" and row["build_peak_rss_mb"] > 0  # Linux resets the high-water mark
+        assert 0 < row["start_rss_mb"] < row["peak_rss_mb"]
     for views in (2, 3):
         assert rows["pi05", views]["ratio_to_pi05"] == pytest.approx(1.0)
         summary = report["summary"][str(views)]
         assert summary["sum_of_parts_ms"] == pytest.approx(sum(rows[p, views]["median_ms"] for p in ROWS[3:]))
         assert summary["deployed_over_parts"] > 0
+        assert 0 < summary["rss_over_weights_without_libraries"] < summary["rss_over_weights"]
 
 
 def test_tiny_latency_benchmark_in_bf16(tmp_path):
