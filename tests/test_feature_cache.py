@@ -100,6 +100,28 @@ def test_a_cache_made_with_other_settings_is_refused(backbones, data, tmp_path):
         unknown.forward(batch)
 
 
+def test_a_bf16_policy_reads_a_cache_built_in_fp32_and_builds_its_own(backbones, data, tmp_path, monkeypatch):
+    from lerobot_policy_jepawam import modeling_jepawam
+
+    policy, pre, meta = _setup(_config(backbones), data)
+    _build(tmp_path / "fp32", policy, pre, meta, data)
+    monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: True)
+    half, _, _ = _setup(_config(backbones, dtype="bfloat16", feature_cache=str(tmp_path / "fp32")), data)
+    half.load_state_dict(policy.state_dict())
+    assert half.model.encoder.blocks[0].attn.qkv.weight.dtype == torch.bfloat16  # held, yet the same weights' hash
+    batch = pre(_training_batch(half.config, meta, data, [0, 5]))
+    _, logs = half.train().forward(batch)
+    assert logs["transition_loss"] > 0
+
+    _build(tmp_path / "bf16", half, pre, meta, data)  # from the held encoder, under its bf16 autocast
+    fp32_cache, bf16_cache = FeatureCache(tmp_path / "fp32"), FeatureCache(tmp_path / "bf16")
+    assert bf16_cache.meta["encoder_sha256"] == fp32_cache.meta["encoder_sha256"]
+    index = torch.arange(20)
+    for content in ("current", "target"):
+        assert torch.allclose(bf16_cache.lookup(content, index, "cpu"), fp32_cache.lookup(content, index, "cpu"),
+                              rtol=5e-2, atol=5e-2)
+
+
 def test_an_interrupted_build_resumes_without_redoing_finished_shards(backbones, data, tmp_path):
     policy, pre, meta = _setup(_config(backbones), data)
     _build(tmp_path / "whole", policy, pre, meta, data)

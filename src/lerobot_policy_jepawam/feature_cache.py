@@ -181,6 +181,9 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
 
     torch_dtype, np_dtype = DTYPES[dtype]
     encoder = encoder.to(device).eval()
+    # A bf16 policy's own encoder holds its weights in bf16 (`hold_frozen_weights`): run it as training does.
+    held = any(p.dtype == torch.bfloat16 for p in encoder.parameters())
+    autocast = torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=held)
     todo = [(i, r) for i, r in enumerate(_shard_ranges(total, shard_size))
             if not all(_shard_path(directory, c, i).is_file() for c in description["contents"])]
     done = total - sum(hi - lo for _, (lo, hi) in todo)
@@ -193,10 +196,11 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
                 rows = (index - lo).numpy()
                 current = current.to(device)
                 features = {}
-                if "current" in out:
-                    features["current"] = encode_current(encoder, current)
-                if "target" in out:
-                    features["target"] = joint_target(encoder, current, future.to(device))
+                with autocast:
+                    if "current" in out:
+                        features["current"] = encode_current(encoder, current)
+                    if "target" in out:
+                        features["target"] = joint_target(encoder, current, future.to(device))
                 for content, value in features.items():
                     value = value.reshape(len(rows), views, patches, -1).to("cpu", torch_dtype)
                     out[content][rows] = value.view(torch.int16).numpy() if dtype == "bfloat16" else value.numpy()
