@@ -220,32 +220,6 @@ def test_cached_condition_keys_values_match_the_plain_euler_loop(make_config):
     torch.testing.assert_close(expert.sample(context, state, noise), x, atol=1e-5, rtol=1e-5)
 
 
-def test_deployed_dit_keeps_its_bf16_weights_from_chunk_to_chunk_with_the_same_result(make_config, monkeypatch):
-    expert = _policy(make_config).eval().model.action_expert
-    context, state, noise = torch.randn(2, 64, 64), torch.randn(2, 6), torch.randn(2, 4, 4)
-
-    def cast_by_autocast():
-        with monkeypatch.context() as patch:
-            patch.setattr(expert, "_deployed_weights", lambda device_type: None)
-            return expert.sample(context, state, noise)
-
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        first = expert.sample(context, state, noise)
-        kept = expert._half_weights[1]
-        assert {w.dtype for w in kept.values()} == {torch.bfloat16} and "proj_out_2.weight" in kept
-        assert torch.equal(first, cast_by_autocast())
-        assert torch.equal(expert.sample(context, state, noise), first) and expert._half_weights[1] is kept
-    with torch.no_grad():
-        expert.model.proj_out_2.weight.add_(0.1)  # in place, as an optimizer step or a load
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):  # a new region: autocast's own cache is gone
-        moved = expert.sample(context, state, noise)
-        assert not torch.equal(moved, first) and torch.equal(moved, cast_by_autocast())
-    expert.train()
-    assert expert._half_weights is None
-    expert.eval().sample(context, state, noise)  # fp32: nothing to keep
-    assert expert._half_weights is None
-
-
 def test_half_precision_only_where_native(make_config, monkeypatch):
     from lerobot_policy_jepawam import modeling_jepawam
     from lerobot_policy_jepawam.modeling_jepawam import compute_dtype

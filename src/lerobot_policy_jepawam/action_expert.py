@@ -17,7 +17,6 @@ import torch.nn.functional as F
 from lerobot.policies.vla_jepa.action_head import ActionEncoder, DiT
 from torch import Tensor, nn
 from torch.distributions import Beta
-from torch.func import functional_call
 
 
 def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
@@ -54,21 +53,13 @@ class FlowMatchingActionExpert(nn.Module):
         self.action_encoder = ActionEncoder(config.action_dim, inner)
         self.position_embedding = nn.Embedding(max(1024, config.chunk_size), inner)
         self.action_decoder = _mlp(hidden, hidden, config.action_dim)
-        self._half_weights: tuple[tuple, dict[str, Tensor]] | None = None  # see `_deployed_weights`
-
-    def train(self, mode: bool = True):
-        if mode:
-            self._half_weights = None  # the weights are about to change; free their copy
-        return super().train(mode)
 
     def sample_time(self, batch_size: int, device: torch.device) -> Tensor:
         u = Beta(*self.beta).sample((batch_size,)).to(device)
         return (self.time_scale - u) / self.time_scale
 
-    def _output(self, noisy: Tensor, t: Tensor, state: Tensor, context: Tensor,
-                weights: dict[str, Tensor] | None = None) -> Tensor:
-        """Raw head output at flow time t (B,): velocity, or clean actions under x-prediction; `weights` replace
-        the DiT's own."""
+    def _output(self, noisy: Tensor, t: Tensor, state: Tensor, context: Tensor) -> Tensor:
+        """Raw head output at flow time t (B,): velocity, or clean actions under x-prediction."""
         bucket = (t * self.num_buckets).long()
         b = noisy.shape[0]
         actions = self.action_encoder(noisy, bucket)
@@ -78,8 +69,7 @@ class FlowMatchingActionExpert(nn.Module):
             self.future_tokens.weight.unsqueeze(0).expand(b, -1, -1),
             actions,
         ], dim=1)
-        inputs = dict(hidden_states=tokens, encoder_hidden_states=context, timestep=bucket)
-        out = self.model(**inputs) if weights is None else functional_call(self.model, weights, (), inputs)
+        out = self.model(hidden_states=tokens, encoder_hidden_states=context, timestep=bucket)
         return self.action_decoder(out[:, -noisy.shape[1]:])
 
     def loss(self, context: Tensor, state: Tensor, actions: Tensor, action_is_pad: Tensor | None) -> Tensor:
@@ -94,9 +84,8 @@ class FlowMatchingActionExpert(nn.Module):
         valid = (~action_is_pad).unsqueeze(-1).to(err.dtype)
         return (err * valid).sum() / (valid.sum() * err.shape[-1]).clamp_min(1)
 
-    def velocity(self, noisy: Tensor, t: Tensor, state: Tensor, context: Tensor,
-                 weights: dict[str, Tensor] | None = None) -> Tensor:
-        out = self._output(noisy, t, state, context, weights)
+    def velocity(self, noisy: Tensor, t: Tensor, state: Tensor, context: Tensor) -> Tensor:
+        out = self._output(noisy, t, state, context)
         if self.prediction == "velocity":
             return out
         # x-prediction: the flow's velocity toward the predicted clean chunk, (x̂ - a_t) / (1 - t).
@@ -108,29 +97,11 @@ class FlowMatchingActionExpert(nn.Module):
         x = noise if noise is not None else torch.randn(b, self.horizon, self.action_dim, device=context.device)
         x = x.to(context.dtype)
         dt = 1.0 / self.num_inference_steps
-        weights = self._deployed_weights(context.device.type)
         with self._fixed_condition(context):
             for k in range(self.num_inference_steps):
                 t = torch.full((b,), k * dt, device=context.device, dtype=x.dtype)
-                x = x + dt * self.velocity(x, t, state, context, weights)
+                x = x + dt * self.velocity(x, t, state, context)
         return x
-
-    def _deployed_weights(self, device_type: str) -> dict[str, Tensor] | None:
-        """In eval mode under autocast, the DiT's Linear weights cast to the autocast dtype once and kept from chunk
-        to chunk. Autocast would cast all of them (~460 M parameters at full size) again for every chunk: the same
-        rounding, so the same result, at the price of reading the fp32 weights each time. The copy takes the place
-        of the one autocast holds during a chunk; it is rebuilt when a weight changes (an optimizer step or a load
-        moves its version counter) and dropped in `train()`."""
-        if self.training or not torch.is_autocast_enabled(device_type):
-            return None
-        dtype = torch.get_autocast_dtype(device_type)
-        linear = [(f"{name}.{kind}", p) for name, layer in self.model.named_modules() if isinstance(layer, nn.Linear)
-                  for kind, p in layer.named_parameters(recurse=False)]
-        key = (dtype, tuple((p.data_ptr(), p._version) for _, p in linear))
-        if self._half_weights is None or self._half_weights[0] != key:
-            self._half_weights = None  # free the stale copy before making the new one
-            self._half_weights = key, {name: p.detach().to(dtype) for name, p in linear}
-        return self._half_weights[1]
 
     @contextmanager
     def _fixed_condition(self, context: Tensor):
