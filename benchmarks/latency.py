@@ -436,7 +436,8 @@ def measure(case: Case, device: str, warmup: int, repeats: int, start_rss: float
     result = {"median_ms": median, "min_ms": min(times), "max_ms": max(times), "times_ms": times,
               "gflop": flops / 1e9, "gflops_per_s": flops / 1e9 / (median / 1e3), "weight_mb": _weight_mb(case.module),
               "peak_rss_mb": _rss_mb(), "peak_rss_since": "built" if since_build else "start",
-              "build_peak_rss_mb": build_peak, "start_rss_mb": start_rss, "threads": torch.get_num_threads(), **case.info}
+              "build_peak_rss_mb": build_peak, "start_rss_mb": start_rss, "threads": torch.get_num_threads(),
+              **case.info}
     if device.startswith("cuda"):
         result["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
     return result

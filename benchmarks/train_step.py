@@ -153,7 +153,8 @@ def main(argv=None) -> None:
     args.workdir.mkdir(parents=True, exist_ok=True)
     rows = [run(size, args.workdir, args.steps, args.warmup, args.dtype) for size in args.size]
     print(f"JEPA-WAM training step, random initialisation, CPU, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, computing in {rows[0]['compute_dtype']}; target: cached <= 0.6x on the fly")
+          f"{torch.get_num_threads()} threads, computing in {rows[0]['compute_dtype']}; "
+          "target: cached <= 0.6x on the fly")
     print(f"{'size':<11}{'batch':>6}{'on the fly s':>14}{'cached s':>10}{'ratio':>7}{'GFLOP fly':>11}{'cached':>8}"
           f"{'FLOP ratio':>12}{'samples/s fly':>15}{'cached':>8}{'cache build s/frame':>21}")
     for r in rows:

@@ -253,7 +253,8 @@ def test_bf16_policy_holds_frozen_weights_in_bf16_without_changing_a_result(make
         held = torch.bfloat16 if native else torch.float32
         encoder_block, qwen_layer = half.model.encoder.blocks[0], half.model.predictor.llm.base_model.model.layers[0]
         assert encoder_block.attn.qkv.weight.dtype == encoder_block.mlp.fc1.bias.dtype == held
-        assert qwen_layer.self_attn.q_proj.base_layer.weight.dtype == qwen_layer.mlp.down_proj.base_layer.weight.dtype == held
+        assert qwen_layer.self_attn.q_proj.base_layer.weight.dtype == held
+        assert qwen_layer.mlp.down_proj.base_layer.weight.dtype == held
         trained = [p for p in half.parameters() if p.requires_grad]
         assert trained and all(p.dtype == torch.float32 for p in trained)  # LoRA, projector, head, DiT: fp32 masters
         for fp32_kept in (encoder_block.norm1.weight, qwen_layer.input_layernorm.weight,
