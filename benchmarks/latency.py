@@ -184,6 +184,11 @@ def jepa_wam_config(setting: Setting, workdir: Path, tiny: bool, device: str, dt
     return config
 
 
+def compute_name(dtype: torch.dtype | None) -> str:
+    """What a row computes in, from a `compute_dtype` (None: fp32)."""
+    return str(dtype or torch.float32).removeprefix("torch.")
+
+
 def deployed_precision(config, device: str, module: torch.nn.Module):
     """What deployed JEPA-WAM does to compute in half precision (nothing in fp32, or where it is emulated), done to
     one of its parts timed alone: its frozen weights held in bf16, and the autocast to run it under."""
@@ -192,7 +197,7 @@ def deployed_precision(config, device: str, module: torch.nn.Module):
     device_type = torch.device(device).type
     dtype = compute_dtype(config, device_type)
     hold_frozen_weights(module, dtype)
-    return compute_autocast(dtype, device_type), str(dtype or torch.float32).removeprefix("torch.")
+    return compute_autocast(dtype, device_type), compute_name(dtype)
 
 
 def build_jepa_wam(setting, workdir, tiny, device, dtype) -> Case:
@@ -202,9 +207,8 @@ def build_jepa_wam(setting, workdir, tiny, device, dtype) -> Case:
     policy = JepaWamPolicy(config).to(device).eval()
     batch = _observation(config.camera_keys, setting, device)
     prompt_ids, _ = policy.model.predictor.tokenize(batch["task"], torch.device(device))
-    compute = str(policy.compute_dtype or torch.float32).removeprefix("torch.")
     info = {"chunk_size": config.chunk_size, "qwen_tokens": _jepa_wam_tokens(config, prompt_ids.shape[1]),
-            "compute_dtype": compute}
+            "compute_dtype": compute_name(policy.compute_dtype)}
     return Case(lambda: policy.predict_action_chunk(batch), policy, info)
 
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from latency import SDPA_FLOPS, prepare_backbones, qwen25_dir
+from latency import SDPA_FLOPS, compute_name, prepare_backbones, qwen25_dir
 from torch.utils.flop_counter import FlopCounterMode
 
 LIBERO_CAMERAS = ["observation.images.image", "observation.images.image2"]
@@ -128,7 +128,7 @@ def run(size: str, workdir: Path, steps: int, warmup: int, dtype: str) -> dict:
                                  delta_timestamps=resolve_delta_timestamps(cfg, meta), return_uint8=True)
     cached = time_steps(policy, preprocessor, cached_data, batch_size, steps, warmup)
     row = {"size": size, "batch_size": batch_size, "steps": steps, "threads": torch.get_num_threads(),
-           "compute_dtype": str(policy.compute_dtype or torch.float32).removeprefix("torch."),
+           "compute_dtype": compute_name(policy.compute_dtype),
            "cache_build_s_per_frame": build_s / frames}
     for name, (times, flops) in (("on_the_fly", on_the_fly), ("cached", cached)):
         median = statistics.median(times)
