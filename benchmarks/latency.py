@@ -89,7 +89,7 @@ PRELOAD = ["lerobot_policy_jepawam.modeling_jepawam", "lerobot_policy_jepawam.ti
 
 
 def qwen25_dir(workdir: Path, tiny: bool) -> Path:
-    return workdir / ("qwen2.5-tiny" if tiny else "qwen2.5-0.5b-random")
+    return workdir / ("qwen2.5-tiny" if tiny else "qwen2.5-0.5b-random-bf16")
 
 
 def qwen3_vl_dir(workdir: Path, tiny: bool) -> Path:
@@ -127,7 +127,9 @@ def _write_qwen25(directory: Path, tiny: bool) -> None:
     write_tiny_qwen(directory, corpus=[TASK, vla_prompt])
     if not tiny:  # keep the tokenizer, replace the tiny trunk by a full-size random one
         torch.manual_seed(0)
-        Qwen2Model(Qwen2Config(**QWEN25_05B)).save_pretrained(directory)
+        # In bf16, as the hub's Qwen/Qwen2.5-0.5B: JEPA-WAM then reads it into fp32 tensors of its own. An fp32 file
+        # would be mapped instead and its pages, read once, would count in the RSS of every model loaded from it.
+        Qwen2Model(Qwen2Config(**QWEN25_05B)).to(torch.bfloat16).save_pretrained(directory)
 
 
 def _write_qwen3_vl(tokenizer_dir: Path, directory: Path, tiny: bool) -> None:
