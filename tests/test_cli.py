@@ -100,7 +100,7 @@ def test_train_resume_and_eval_from_a_self_contained_checkpoint(tmp_path):
     shutil.rmtree(tmp_path / "backbones")
     shutil.rmtree(data)
     eval_dir = tmp_path / "eval"
-    _run([str(BIN / "lerobot-eval"), f"--policy.path={deployed}", "--policy.device=cpu",
+    _run([str(BIN / "lerobot-eval"), f"--policy.path={deployed}", "--policy.device=cpu", "--policy.deploy_only=true",
           "--env.type=jepawam_toy", "--env.discover_packages_path=jepawam_toy_env",
           "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={eval_dir}"], tmp_path)
     info = json.loads((eval_dir / "eval_info.json").read_text())

@@ -283,3 +283,55 @@ def test_compiles_only_when_asked(make_config):
     assert all(m._compiled_call_impl is not None for m in blocks)
     assert _policy(make_config).model.encoder._compiled_call_impl is None
     assert compiled.state_dict().keys() == _policy(make_config).state_dict().keys()
+
+
+def test_deploy_only_merges_lora_holds_every_matrix_in_bf16_and_acts_as_the_trained_policy(make_config, monkeypatch,
+                                                                                          tmp_path):
+    from lerobot_policy_jepawam import modeling_jepawam
+
+    monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: True)
+    trained = _policy(make_config, dtype="bfloat16").eval()
+    lora_b = [m.weight for name, m in trained.named_modules() if name.endswith("lora_B.default")]
+    with torch.no_grad():  # as after training: a LoRA that changes Qwen (it starts at zero)
+        for weight in lora_b:
+            weight.normal_(std=0.5)
+    trained.save_pretrained(tmp_path / "ckpt")
+    obs, noise = observation(make_batch()), torch.randn(2, 4, 4)
+    reference = trained.predict_action_chunk(obs, noise=noise)
+    with torch.no_grad():
+        for weight in lora_b:
+            weight.zero_()
+    without_lora = trained.predict_action_chunk(obs, noise=noise)
+
+    config = copy.deepcopy(trained.config)
+    config.deploy_only = True
+    deployed = JepaWamPolicy.from_pretrained(tmp_path / "ckpt", config=config)
+    qwen_layer = deployed.model.predictor.llm.base_model.model.layers[0]
+    assert qwen_layer.self_attn.q_proj.merged and qwen_layer.mlp.down_proj.merged
+    assert not any(p.requires_grad for p in deployed.parameters())
+    matrices = [m.weight for m in deployed.modules() if isinstance(m, torch.nn.Linear)]
+    assert len(matrices) > 50 and all(w.dtype == torch.bfloat16 for w in matrices)  # the DiT's and projector's too
+    assert deployed.model.action_expert.model.transformer_blocks[0].ff.net[2].weight.dtype == torch.bfloat16
+    assert deployed.model.predictor.llm.get_input_embeddings().weight.dtype == torch.float32
+    actions = deployed.predict_action_chunk(obs, noise=noise)
+    # Merging rounds W + BA to bf16 once instead of adding BA x to W x: equal within bf16, far from no LoRA at all.
+    error, lora_effect = (actions - reference).abs().max(), (without_lora - reference).abs().max()
+    assert error < 0.05 * lora_effect, (error, lora_effect)
+
+    with pytest.raises(ValueError, match="deploy_only"):
+        deployed.get_optim_params()
+    with pytest.raises(ValueError, match="deploy_only"):
+        deployed.save_pretrained(tmp_path / "again")
+
+
+def test_deploy_only_without_lora_is_bit_exact_with_the_trainable_policy(make_config, monkeypatch):
+    from lerobot_policy_jepawam import modeling_jepawam
+
+    monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: True)
+    trainable = _policy(make_config, dtype="bfloat16", use_lora=False).eval()
+    deployed = _policy(make_config, dtype="bfloat16", use_lora=False, deploy_only=True)
+    deployed.load_state_dict(trainable.state_dict())  # fp32 masters rounded into the held bf16 weights
+    assert deployed.model.action_expert.state_encoder.layer1.weight.dtype == torch.bfloat16
+    obs, noise = observation(make_batch()), torch.randn(2, 4, 4)
+    assert torch.equal(deployed.eval().predict_action_chunk(obs, noise=noise),
+                       trainable.predict_action_chunk(obs, noise=noise))

@@ -133,6 +133,10 @@ class JepaWamConfig(PreTrainedConfig):
     dtype: str = "bfloat16"
     # torch.compile the encoder, Qwen and the DiT (on their first call; training and deployment alike).
     compile_model: bool = False
+    # For lerobot-eval and robots only: LoRA is merged into Qwen and, where the policy computes in bf16, every weight
+    # matrix is held in bf16, the trained ones too (no fp32 masters): faster and smaller, same actions within bf16
+    # rounding. Such a policy neither trains nor saves (`modeling_jepawam.prepare_for_deployment`).
+    deploy_only: bool = False
     optimizer_lr: float = 2e-4
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
     optimizer_eps: float = 1e-8

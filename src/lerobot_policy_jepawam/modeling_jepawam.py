@@ -21,6 +21,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot.utils.device_utils import resolve_safetensors_device
+from peft import PeftModel
 from safetensors.torch import load_model
 from torch import Tensor, nn
 
@@ -155,6 +156,16 @@ def hold_frozen_weights(module: nn.Module, dtype: torch.dtype | None) -> None:
             layer.to(dtype)
 
 
+def prepare_for_deployment(module: nn.Module, compute: torch.dtype | None) -> None:
+    """`deploy_only`, once the trained weights are final: merge LoRA into Qwen's base weights (one matmul per
+    projection instead of three; a quarter of Qwen's time on a CPU), then freeze everything and hold every weight
+    matrix in `compute` precision, so that the DiT's fp32 masters are neither cast on every chunk nor kept."""
+    for lora in [m for m in module.modules() if isinstance(m, PeftModel)]:
+        lora.merge_adapter()
+    module.requires_grad_(False)
+    hold_frozen_weights(module, compute)
+
+
 class JepaWamPolicy(PreTrainedPolicy):
     config_class = JepaWamConfig
     name = "jepa_wam"
@@ -169,6 +180,8 @@ class JepaWamPolicy(PreTrainedPolicy):
         # Decided once, for the device lerobot places the policy on (`config.device`).
         self.compute_dtype = compute_dtype(config, torch.device(config.device).type)
         self.model = JepaWamModel(config, from_checkpoint_dir, self.compute_dtype)
+        if config.deploy_only and from_checkpoint_dir is None:  # else after the checkpoint loads
+            prepare_for_deployment(self.model, self.compute_dtype)
         # Training noise, flow times and dropout are drawn from a stream seeded by (run seed, step, rank),
         # both saved with the weights: a resumed run replays exactly, whatever else the loop draws.
         self.register_buffer("rng_seed", torch.tensor(torch.initial_seed() % 2**62, dtype=torch.long))
@@ -183,6 +196,9 @@ class JepaWamPolicy(PreTrainedPolicy):
         self.reset()
 
     def get_optim_params(self) -> list[nn.Parameter]:
+        if self.config.deploy_only:
+            raise ValueError("a `deploy_only` policy cannot train: its LoRA is merged into Qwen and its weights are "
+                             "held for inference. Train without `--policy.deploy_only=true`.")
         return [p for p in self.parameters() if p.requires_grad]
 
     def reset(self) -> None:
@@ -280,6 +296,9 @@ class JepaWamPolicy(PreTrainedPolicy):
     # --- checkpoints ----------------------------------------------------------------------------
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        if self.config.deploy_only:  # Qwen's base weights now include LoRA, which a reload would add again
+            raise ValueError("a `deploy_only` policy cannot be saved: its LoRA is merged into Qwen's weights. Save or "
+                             "push the checkpoint it was loaded from.")
         super()._save_pretrained(save_directory, state_dict=state_dict)
         save_qwen_files(self.model.predictor, Path(save_directory) / QWEN_SUBDIR)
 
@@ -320,4 +339,6 @@ class JepaWamPolicy(PreTrainedPolicy):
         if missing or unexpected:
             raise RuntimeError(f"{model_file} does not match this JEPA-WAM configuration: missing keys "
                                f"{missing[:10]}, unexpected keys {unexpected[:10]}")
+        if model.config.deploy_only:
+            prepare_for_deployment(model.model, model.compute_dtype)
         return model

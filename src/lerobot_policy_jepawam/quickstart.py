@@ -87,7 +87,7 @@ def _write_untrained(out: Path, backbones: Path, data: Path, seed: int) -> Path:
 
 def _evaluate(name: str, checkpoint: Path, out: Path, plan: Plan) -> dict[str, float]:
     eval_dir = out / f"eval_{name}"
-    _run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
+    _run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--policy.deploy_only=true",
           "--env.type=jepawam_fetch", f"--env.task={plan.tasks}", f"--env.image_size={IMAGE_SIZE}",
           f"--eval.n_episodes={plan.eval_episodes}", f"--eval.batch_size={min(plan.eval_episodes, 10)}",
           "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}"], out / f"eval_{name}.log")
