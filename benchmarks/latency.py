@@ -8,6 +8,7 @@ peak while running chunks (the high-water mark restarts once the model is built)
 """
 
 import argparse
+import functools
 import json
 import multiprocessing
 import os
@@ -79,7 +80,7 @@ SETTINGS = {
 # The speed issue's measurements (one core, fp32, random weights, batch 1), in seconds per chunk, to compare against.
 ISSUE_REFERENCE_S = {"pi05, 2 views (3.7 TFLOP)": 104, "pi05, 3 views": 139, "vla_jepa, 2 views": 31,
                      "V-JEPA ViT-L 384 x 2 views": 19.9, "Qwen2-0.5B over ~1.26k tokens": 25.3, "DiT-L 4 steps": 5.4}
-MODELS = ["jepa_wam", "pi05", "vla_jepa"]
+MODELS = ["jepa_wam", "jepa_wam.trainable", "pi05", "vla_jepa"]
 PARTS = ["jepa_wam.vjepa_encoder", "jepa_wam.qwen_trunk", "jepa_wam.dit_expert"]
 PRELOAD = ["lerobot_policy_jepawam.modeling_jepawam", "lerobot_policy_jepawam.tiny",
            "lerobot.policies.pi05.modeling_pi05", "lerobot.policies.vla_jepa.modeling_vla_jepa"]
@@ -192,25 +193,28 @@ def compute_name(dtype: torch.dtype | None) -> str:
 
 
 def deployed_precision(config, device: str, module: torch.nn.Module):
-    """What deployed JEPA-WAM does to compute in half precision (nothing in fp32, or where it is emulated), done to
-    one of its parts timed alone: its frozen weights held in bf16, and the autocast to run it under."""
-    from lerobot_policy_jepawam.modeling_jepawam import compute_autocast, compute_dtype, hold_frozen_weights
+    """What `deploy_only` does to JEPA-WAM, done to one of its parts timed alone (`prepare_for_deployment`: LoRA
+    merged, weights held in bf16 where bf16 is native), and the autocast to run it under."""
+    from lerobot_policy_jepawam.modeling_jepawam import compute_autocast, compute_dtype, prepare_for_deployment
 
     device_type = torch.device(device).type
     dtype = compute_dtype(config, device_type)
-    hold_frozen_weights(module, dtype)
+    prepare_for_deployment(module, dtype)
     return compute_autocast(dtype, device_type), compute_name(dtype)
 
 
-def build_jepa_wam(setting, workdir, tiny, device, dtype) -> Case:
+def build_jepa_wam(setting, workdir, tiny, device, dtype, deploy_only: bool = True) -> Case:
+    """As `lerobot-eval --policy.deploy_only=true` runs it, or (`deploy_only=False`) as an evaluation during
+    training does: LoRA unmerged, fp32 master weights for the trained parts."""
     from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy
 
     config = jepa_wam_config(setting, workdir, tiny, device, dtype)
+    config.deploy_only = deploy_only
     policy = JepaWamPolicy(config).to(device).eval()
     batch = _observation(config.camera_keys, setting, device)
     prompt_ids, _ = policy.model.predictor.tokenize(batch["task"], torch.device(device))
     info = {"chunk_size": config.chunk_size, "qwen_tokens": _jepa_wam_tokens(config, prompt_ids.shape[1]),
-            "compute_dtype": compute_name(policy.compute_dtype)}
+            "compute_dtype": compute_name(policy.compute_dtype), "deploy_only": deploy_only}
     return Case(lambda: policy.predict_action_chunk(batch), policy, info)
 
 
@@ -372,7 +376,8 @@ def build_vla_jepa(setting, workdir, tiny, device, dtype) -> Case:
     return Case(lambda: policy.predict_action_chunk(batch), policy, info)
 
 
-BUILDERS = {"jepa_wam": build_jepa_wam, "pi05": build_pi05, "vla_jepa": build_vla_jepa,
+BUILDERS = {"jepa_wam": build_jepa_wam, "jepa_wam.trainable": functools.partial(build_jepa_wam, deploy_only=False),
+            "pi05": build_pi05, "vla_jepa": build_vla_jepa,
             "jepa_wam.vjepa_encoder": build_vjepa_encoder, "jepa_wam.qwen_trunk": build_qwen_trunk,
             "jepa_wam.dit_expert": build_dit_expert}
 

@@ -12,7 +12,8 @@ import pytest
 import torch
 
 SCRIPT = Path(__file__).parents[1] / "benchmarks" / "latency.py"
-ROWS = ["jepa_wam", "pi05", "vla_jepa", "jepa_wam.vjepa_encoder", "jepa_wam.qwen_trunk", "jepa_wam.dit_expert"]
+PARTS = ["jepa_wam.vjepa_encoder", "jepa_wam.qwen_trunk", "jepa_wam.dit_expert"]
+ROWS = ["jepa_wam", "jepa_wam.trainable", "pi05", "vla_jepa", *PARTS]
 
 
 def _run(cmd: list[str], timeout: int) -> str:
@@ -47,7 +48,7 @@ def test_tiny_latency_benchmark(tmp_path):
     for views in (2, 3):
         assert rows["pi05", views]["ratio_to_pi05"] == pytest.approx(1.0)
         summary = report["summary"][str(views)]
-        assert summary["sum_of_parts_ms"] == pytest.approx(sum(rows[p, views]["median_ms"] for p in ROWS[3:]))
+        assert summary["sum_of_parts_ms"] == pytest.approx(sum(rows[p, views]["median_ms"] for p in PARTS))
         assert summary["deployed_over_parts"] > 0
         assert 0 < summary["rss_over_weights_without_libraries"] < summary["rss_over_weights"]
 
@@ -57,12 +58,17 @@ def test_tiny_latency_benchmark_in_bf16(tmp_path):
 
     out_json = tmp_path / "latency.json"
     _run([sys.executable, str(SCRIPT), "--tiny", "--repeats", "1", "--warmup", "0", "--views", "2", "--dtype",
-          "bfloat16", "--models", "jepa_wam", "pi05", "jepa_wam.dit_expert", "--workdir", str(tmp_path / "backbones"),
-          "--json", str(out_json)], timeout=120)
+          "bfloat16", "--models", "jepa_wam", "jepa_wam.trainable", "pi05", "jepa_wam.dit_expert", "--workdir",
+          str(tmp_path / "backbones"), "--json", str(out_json)], timeout=120)
     rows = {row["model"]: row for row in json.loads(out_json.read_text())["rows"]}
-    jepa_wam = "bfloat16" if cpu_has_native(torch.bfloat16) else "float32"  # emulated bf16 is not used
+    native = cpu_has_native(torch.bfloat16)
+    jepa_wam = "bfloat16" if native else "float32"  # emulated bf16 is not used
     assert [rows[m]["compute_dtype"] for m in ("jepa_wam", "pi05", "jepa_wam.dit_expert")] == [jepa_wam, "bfloat16",
                                                                                                jepa_wam]
+    assert rows["jepa_wam"]["deploy_only"] and not rows["jepa_wam.trainable"]["deploy_only"]
+    # deploy_only holds the trained weights (the DiT's above all) in bf16 too, where bf16 is native.
+    deployed, trainable = rows["jepa_wam"]["weight_mb"], rows["jepa_wam.trainable"]["weight_mb"]
+    assert deployed < 0.8 * trainable if native else deployed == trainable
 
 
 def test_tiny_train_step_benchmark(tmp_path):
