@@ -11,9 +11,11 @@ One batch, top to bottom (`JepaWamModel.encode`, then `JepaWamModel.forward`):
     (`feature_cache.py`) training reads Z_t and Y from disk instead of running V-JEPA.
 """
 
+import ctypes
 import logging
+import sys
 from collections import deque
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager, nullcontext, suppress
 from pathlib import Path
 
 import torch
@@ -164,6 +166,15 @@ def prepare_for_deployment(module: nn.Module, compute: torch.dtype | None) -> No
         lora.merge_adapter()
     module.requires_grad_(False)
     hold_frozen_weights(module, compute)
+    _return_freed_memory()
+
+
+def _return_freed_memory() -> None:
+    """glibc keeps the heap pages that the fp32 weights, now held in bf16, and the loaded checkpoint were freed from
+    (~0.4 GB at full size); hand them back to the OS so that the deployed policy's RSS is its weights."""
+    if sys.platform == "linux":
+        with suppress(OSError):  # not glibc (e.g. musl)
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
 class JepaWamPolicy(PreTrainedPolicy):
