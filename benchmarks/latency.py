@@ -18,7 +18,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -158,6 +158,8 @@ class Case:
     run: Callable[[], torch.Tensor]  # one action chunk, or one part of it
     module: torch.nn.Module
     info: dict
+    # The model's own parts, each run alone on inputs of the chunk's shapes, timed between its chunks.
+    parts: dict[str, Callable[[], torch.Tensor]] = field(default_factory=dict)
 
 
 def _features(setting: Setting, cameras) -> tuple[dict, dict]:
@@ -213,9 +215,36 @@ def build_jepa_wam(setting, workdir, tiny, device, dtype, deploy_only: bool = Tr
     policy = JepaWamPolicy(config).to(device).eval()
     batch = _observation(config.camera_keys, setting, device)
     prompt_ids, _ = policy.model.predictor.tokenize(batch["task"], torch.device(device))
-    info = {"chunk_size": config.chunk_size, "qwen_tokens": _jepa_wam_tokens(config, prompt_ids.shape[1]),
+    tokens = _jepa_wam_tokens(config, prompt_ids.shape[1])
+    info = {"chunk_size": config.chunk_size, "qwen_tokens": tokens,
             "compute_dtype": compute_name(policy.compute_dtype), "deploy_only": deploy_only}
-    return Case(lambda: policy.predict_action_chunk(batch), policy, info)
+    return Case(lambda: policy.predict_action_chunk(batch), policy, info,
+                parts=_jepa_wam_parts(policy, batch, tokens) if deploy_only else {})
+
+
+def _jepa_wam_parts(policy, batch: dict, tokens: int) -> dict[str, Callable[[], torch.Tensor]]:
+    """The deployed policy's encoder, Qwen trunk and DiT, as `PARTS` time them in processes of their own."""
+    from lerobot_policy_jepawam.modeling_jepawam import camera_frames
+    from lerobot_policy_jepawam.representation import encode_current
+
+    model, device = policy.model, batch[OBS_STATE].device
+    images, _ = camera_frames(policy.config, batch)
+    llm, hidden = model.predictor.llm, model.predictor.hidden_size
+    embeds = torch.randn(1, tokens, hidden, device=device)
+    mask = torch.ones(1, tokens, dtype=torch.long, device=device)
+    positions = torch.arange(tokens, device=device)[None]
+    context = torch.randn(1, policy.config.num_action_placeholders, hidden, device=device)
+
+    def deployed(run):
+        def part():
+            with torch.no_grad(), policy._autocast():
+                return run()
+        return part
+
+    return {"jepa_wam.vjepa_encoder": deployed(lambda: encode_current(model.encoder, images)),
+            "jepa_wam.qwen_trunk": deployed(lambda: llm(inputs_embeds=embeds, attention_mask=mask,
+                                                        position_ids=positions).last_hidden_state),
+            "jepa_wam.dit_expert": deployed(lambda: model.action_expert.sample(context, policy._state(batch)))}
 
 
 def _jepa_wam_tokens(config, prompt_tokens: int) -> int:
@@ -436,13 +465,13 @@ def measure(case: Case, device: str, warmup: int, repeats: int, start_rss: float
         case.run()
     for _ in range(warmup):
         case.run()
-    times = []
+        for part in case.parts.values():
+            part()
+    times, part_times = [], {name: [] for name in case.parts}
     for _ in range(repeats):
-        _sync(device)
-        start = time.perf_counter()
-        case.run()
-        _sync(device)
-        times.append((time.perf_counter() - start) * 1e3)
+        times.append(_time_ms(case.run, device))
+        for name, part in case.parts.items():  # interleaved, so that the machine's drift hits both alike
+            part_times[name].append(_time_ms(part, device))
     median, flops = statistics.median(times), counter.get_total_flops()
     result = {"median_ms": median, "min_ms": min(times), "max_ms": max(times), "times_ms": times,
               "gflop": flops / 1e9, "gflops_per_s": flops / 1e9 / (median / 1e3), "weight_mb": _weight_mb(case.module),
@@ -451,7 +480,17 @@ def measure(case: Case, device: str, warmup: int, repeats: int, start_rss: float
               **case.info}
     if device.startswith("cuda"):
         result["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    if case.parts:
+        result["parts_in_process_ms"] = {name: statistics.median(t) for name, t in part_times.items()}
     return result
+
+
+def _time_ms(run: Callable[[], torch.Tensor], device: str) -> float:
+    _sync(device)
+    start = time.perf_counter()
+    run()
+    _sync(device)
+    return (time.perf_counter() - start) * 1e3
 
 
 def run_task(task: dict) -> dict:
@@ -508,7 +547,10 @@ def add_ratios(rows: list[dict]) -> dict:
         deployed = by_key.get(("jepa_wam", views))
         if deployed and all(parts):
             total = sum(p["median_ms"] for p in parts)
+            in_process = sum(deployed["parts_in_process_ms"].values())
             summary[views] = {"sum_of_parts_ms": total, "deployed_over_parts": deployed["median_ms"] / total,
+                              "sum_of_parts_in_process_ms": in_process,
+                              "deployed_over_parts_in_process": deployed["median_ms"] / in_process,
                               "deployed_over_pi05": deployed.get("ratio_to_pi05"),
                               "rss_over_weights": deployed["peak_rss_mb"] / deployed["weight_mb"],
                               "rss_over_weights_without_libraries":
@@ -543,7 +585,8 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
         target = " (target <= 0.47)" if views == 2 else ""
         lines.append(f"{views} views: jepa_wam / pi05 = {pi05}{target}; "
                      f"jepa_wam / sum of parts ({s['sum_of_parts_ms']:.1f} ms) = {s['deployed_over_parts']:.3f} "
-                     f"(target <= 0.95); peak RSS / weights = {s['rss_over_weights']:.2f} (target <= 1.2; "
+                     f"(target <= 0.95), timed between its chunks in its process ({s['sum_of_parts_in_process_ms']:.1f}"
+                     f" ms) = {s['deployed_over_parts_in_process']:.3f}; peak RSS / weights = {s['rss_over_weights']:.2f} (target <= 1.2; "
                      f"{s['rss_over_weights_without_libraries']:.2f} without the RSS of the libraries before building)")
     return "\n".join(lines)
 

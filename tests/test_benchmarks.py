@@ -50,6 +50,10 @@ def test_tiny_latency_benchmark(tmp_path):
         summary = report["summary"][str(views)]
         assert summary["sum_of_parts_ms"] == pytest.approx(sum(rows[p, views]["median_ms"] for p in PARTS))
         assert summary["deployed_over_parts"] > 0
+        in_process = rows["jepa_wam", views]["parts_in_process_ms"]
+        assert sorted(in_process) == sorted(PARTS) and min(in_process.values()) > 0
+        assert summary["deployed_over_parts_in_process"] == pytest.approx(
+            rows["jepa_wam", views]["median_ms"] / sum(in_process.values()))
         assert 0 < summary["rss_over_weights_without_libraries"] < summary["rss_over_weights"]
 
 
