@@ -285,6 +285,20 @@ def test_compiles_only_when_asked(make_config):
     assert compiled.state_dict().keys() == _policy(make_config).state_dict().keys()
 
 
+@pytest.mark.slow
+def test_compiled_policy_acts_as_the_eager_one_and_trains(make_config):
+    """torch.compile (inductor, ~2 min on 2 cores) on the deployment and the training path."""
+    eager = _policy(make_config).eval()
+    compiled = _policy(make_config, compile_model=True).eval()
+    compiled.load_state_dict(eager.state_dict())
+    obs, noise = observation(make_batch()), torch.randn(2, 4, 4)
+    torch.testing.assert_close(compiled.predict_action_chunk(obs, noise=noise),
+                               eager.predict_action_chunk(obs, noise=noise), rtol=1e-4, atol=1e-5)
+    loss, _ = compiled.train()(make_batch())  # inductor draws its own dropout masks: same loss only in law
+    loss.backward()
+    assert torch.isfinite(loss) and all(p.grad is not None for p in compiled.parameters() if p.requires_grad)
+
+
 def test_deploy_only_merges_lora_holds_every_matrix_in_bf16_and_acts_as_the_trained_policy(make_config, monkeypatch,
                                                                                           tmp_path):
     from lerobot_policy_jepawam import modeling_jepawam
