@@ -160,8 +160,8 @@ def hold_frozen_weights(module: nn.Module, dtype: torch.dtype | None) -> None:
 
 def prepare_for_deployment(module: nn.Module, compute: torch.dtype | None) -> None:
     """`deploy_only`, once the trained weights are final: merge LoRA into Qwen's base weights (one matmul per
-    projection instead of three; a quarter of Qwen's time on a CPU), then freeze everything and hold every weight
-    matrix in `compute` precision, so that the DiT's fp32 masters are neither cast on every chunk nor kept."""
+    projection instead of three; a quarter of Qwen's time in bf16 on a CPU), then freeze everything and hold every
+    weight matrix in `compute` precision, so that the DiT's fp32 masters are neither cast on every chunk nor kept."""
     for lora in [m for m in module.modules() if isinstance(m, PeftModel)]:
         lora.merge_adapter()
     module.requires_grad_(False)
@@ -170,8 +170,8 @@ def prepare_for_deployment(module: nn.Module, compute: torch.dtype | None) -> No
 
 
 def _return_freed_memory() -> None:
-    """glibc keeps the heap pages that the fp32 weights, now held in bf16, and the loaded checkpoint were freed from
-    (~0.4 GB at full size); hand them back to the OS so that the deployed policy's RSS is its weights."""
+    """glibc keeps the heap pages freed by the fp32 weights now held in bf16 and by the loaded checkpoint (~0.4 GB at
+    full size); hand them back to the OS, so that the deployed policy's RSS is its weights."""
     if sys.platform == "linux":
         with suppress(OSError):  # not glibc (e.g. musl)
             ctypes.CDLL("libc.so.6").malloc_trim(0)
