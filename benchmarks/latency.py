@@ -229,11 +229,9 @@ def _jepa_wam_parts(policy, batch: dict, tokens: int) -> dict[str, Callable[[], 
 
     model, device = policy.model, batch[OBS_STATE].device
     images, _ = camera_frames(policy.config, batch)
-    llm, hidden = model.predictor.llm, model.predictor.hidden_size
-    embeds = torch.randn(1, tokens, hidden, device=device)
-    mask = torch.ones(1, tokens, dtype=torch.long, device=device)
-    positions = torch.arange(tokens, device=device)[None]
-    context = torch.randn(1, policy.config.num_action_placeholders, hidden, device=device)
+    qwen = _qwen_trunk(model.predictor.llm, tokens, device)
+    context = torch.randn(1, policy.config.num_action_placeholders, model.predictor.hidden_size, device=device)
+    state = policy._state(batch)
 
     def deployed(run):
         def part():
@@ -242,9 +240,16 @@ def _jepa_wam_parts(policy, batch: dict, tokens: int) -> dict[str, Callable[[], 
         return part
 
     return {"jepa_wam.vjepa_encoder": deployed(lambda: encode_current(model.encoder, images)),
-            "jepa_wam.qwen_trunk": deployed(lambda: llm(inputs_embeds=embeds, attention_mask=mask,
-                                                        position_ids=positions).last_hidden_state),
-            "jepa_wam.dit_expert": deployed(lambda: model.action_expert.sample(context, policy._state(batch)))}
+            "jepa_wam.qwen_trunk": deployed(qwen),
+            "jepa_wam.dit_expert": deployed(lambda: model.action_expert.sample(context, state))}
+
+
+def _qwen_trunk(llm, tokens: int, device) -> Callable[[], torch.Tensor]:
+    """Qwen over `tokens` random embeddings, all attended, at positions 0..tokens-1: the deployed sequence's shape."""
+    embeds = torch.randn(1, tokens, llm.config.hidden_size, device=device)
+    mask = torch.ones(1, tokens, dtype=torch.long, device=device)
+    positions = torch.arange(tokens, device=device)[None]
+    return lambda: llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions).last_hidden_state
 
 
 def _jepa_wam_tokens(config, prompt_tokens: int) -> int:
@@ -282,14 +287,12 @@ def build_qwen_trunk(setting, workdir, tiny, device, dtype) -> Case:
     predictor = SharedPredictor(config, llm, tokenizer, visual_dim=spec.embed_dim).to(device).eval()
     prompt_ids, _ = predictor.tokenize([TASK], torch.device(device))
     tokens = _jepa_wam_tokens(config, prompt_ids.shape[1])
-    embeds = torch.randn(1, tokens, predictor.hidden_size, device=device)
-    mask = torch.ones(1, tokens, dtype=torch.long, device=device)
-    positions = torch.arange(tokens, device=device)[None]
+    qwen = _qwen_trunk(predictor.llm, tokens, device)
     autocast, compute = deployed_precision(config, device, predictor)
 
     def run():
         with torch.no_grad(), autocast:
-            return predictor.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions).last_hidden_state
+            return qwen()
 
     return Case(run, predictor, {"qwen_tokens": tokens, "compute_dtype": compute})
 
@@ -419,11 +422,11 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def _rss_mb(field: str = "VmHWM") -> float:
+def _rss_mb(key: str = "VmHWM") -> float:
     # VmHWM is this process's own high-water mark, starting from the imports it was forked with, VmRSS its current
     # size (Linux only, as the forkserver is Unix only).
     status = Path("/proc/self/status").read_text()
-    return int(next(line for line in status.splitlines() if line.startswith(f"{field}:")).split()[1]) / 1024
+    return int(next(line for line in status.splitlines() if line.startswith(f"{key}:")).split()[1]) / 1024
 
 
 def _reset_peak_rss() -> bool:
@@ -585,8 +588,9 @@ def format_table(header: str, rows: list[dict], summary: dict) -> str:
         target = " (target <= 0.47)" if views == 2 else ""
         lines.append(f"{views} views: jepa_wam / pi05 = {pi05}{target}; "
                      f"jepa_wam / sum of parts ({s['sum_of_parts_ms']:.1f} ms) = {s['deployed_over_parts']:.3f} "
-                     f"(target <= 0.95), timed between its chunks in its process ({s['sum_of_parts_in_process_ms']:.1f}"
-                     f" ms) = {s['deployed_over_parts_in_process']:.3f}; peak RSS / weights = {s['rss_over_weights']:.2f} (target <= 1.2; "
+                     f"(target <= 0.95), timed between its chunks in its process "
+                     f"({s['sum_of_parts_in_process_ms']:.1f} ms) = {s['deployed_over_parts_in_process']:.3f}; "
+                     f"peak RSS / weights = {s['rss_over_weights']:.2f} (target <= 1.2; "
                      f"{s['rss_over_weights_without_libraries']:.2f} without the RSS of the libraries before building)")
     return "\n".join(lines)
 
