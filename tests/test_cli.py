@@ -210,9 +210,28 @@ def test_quickstart_smoke_runs_end_to_end(tmp_path):
     assert set(results["success_pc"]["trained"]) == {"reach", "push", "pick_place"}
     assert (out / "training_loss.png").stat().st_size > 0 and list(out.glob("rollout_*.mp4"))
     assert "untrained" in log
+    for noise in ("Traceback", "OSError", "FutureWarning", "Adroit", "Map:", "Writing model shards"):
+        assert noise not in log, f"the quickstart's terminal shows {noise!r}"
     proc = subprocess.run([str(BIN / "jepawam-quickstart"), "--smoke", f"--output_dir={out}"],
                           capture_output=True, text=True)
     assert proc.returncode != 0 and "--overwrite" in proc.stderr  # an earlier run is never clobbered silently
+
+
+def test_quickstart_terminal_shows_progress_and_errors_not_library_noise(tmp_path):
+    from lerobot_policy_jepawam.quickstart import _run, _shown
+
+    step = "INFO 2026-12-15 21:14:42 ot_train.py:641 step:3 smpl:12 loss:2.503"
+    assert _shown("Training:  10%|#  | 3/30 " + step + "\n") == step  # behind a progress bar
+    assert _shown("INFO 2026-12-15 21:14:42 ot_train.py:300 Creating policy") is None
+    assert _shown("ERROR 2026-12-15 21:14:42 ot_train.py:300 CUDA out of memory").startswith("ERROR")
+    assert _shown("WARNING 2026-12-15 21:14:42 feature_cache.py:9 stale cache").startswith("WARNING")
+    assert _shown("WARNING 2026-12-15 21:14:42 ice_utils.py:63 Using CPU, this will be slow.") is None
+    assert _shown("OSError: libavutil.so.60: cannot open shared object file") is None
+    assert _shown("  warnings.warn(") is None
+
+    failing = [sys.executable, "-c", "import sys; print('last words'); sys.exit(3)"]
+    with pytest.raises(SystemExit, match="(?s)command failed \\(3\\).*last words"):
+        _run(failing, tmp_path / "failing.log")
 
 
 def test_quickstart_demo_counts_follow_its_tasks():

@@ -6,6 +6,12 @@ The pi05_jepa processor module is imported too: its registered step must be know
 pipeline (lerobot-eval, resume) is loaded, and it costs nothing more than the pi05 modules that
 `lerobot.policies` imports anyway."""
 
+import warnings
+
+# LeRobot 0.6.1 pins transformers < 5.6, so PEFT's deprecation notice for it is nothing a user can act on. In
+# LeRobot's own CLIs PEFT is imported before this plugin; this quiets the notice in the package's own CLIs.
+warnings.filterwarnings("ignore", message=r"Support for Transformers < 5\.6", category=FutureWarning)
+
 from .configuration_jepawam import JepaWamConfig
 from .configuration_pi05jepa import PI05JepaConfig
 from .processor_pi05jepa import Pi05JepaSplitFutureFrameStep

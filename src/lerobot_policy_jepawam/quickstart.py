@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from .sim.config import TASK_NAMES, split_tasks
-from .sim.demos import episodes_per_task, record
+from .sim.demos import episodes_per_task, record, video_backend
 
 REPO_ID = "local/jepawam_fetch"
 IMAGE_SIZE = 96
@@ -46,8 +46,24 @@ class Plan:
 SMOKE = Plan(num_episodes="2", steps=3, batch_size=4, eval_episodes=2)
 
 
+# A record of LeRobot's logging (`init_logging`'s format), possibly behind a progress bar on the same line.
+LOG_RECORD = re.compile(r"(INFO|WARNING|ERROR|CRITICAL) \d{4}-\d\d-\d\d [\d:]+ \S+:\d+ (.*)")
+PROGRESS = re.compile(r"step:\d|pc_success|Feature cache")
+EXPECTED = re.compile(r"Using CPU, this will be slow")  # the quickstart runs on the CPU by design
+
+
+def _shown(line: str) -> str | None:
+    """What a CLI's output line shows on the terminal: LeRobot's own progress records and every warning or error
+    record it logs; the libraries' prints, warnings and progress bars stay in the log."""
+    record = LOG_RECORD.search(line)
+    if record and ((record[1] == "INFO" and PROGRESS.search(record[2]))
+                   or (record[1] != "INFO" and not EXPECTED.search(record[2]))):
+        return record[0].rstrip()[:240]
+    return None
+
+
 def _run(cmd: list[str], log: Path) -> str:
-    """Run a CLI, echo its output and keep it in `log`."""
+    """Run a CLI, echo its progress and keep all its output in `log`; a failure shows the output's last lines."""
     print("$", " ".join(cmd), flush=True)
     lines = []
     with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1) as proc, \
@@ -55,8 +71,8 @@ def _run(cmd: list[str], log: Path) -> str:
         for line in proc.stdout:
             sink.write(line)
             lines.append(line)
-            if re.search(r"step:\d|pc_success|Feature cache|Error|error:", line):
-                print("  " + line[max(line.find("INFO"), 0):].rstrip()[:240], flush=True)  # drop the progress bar
+            if shown := _shown(line):
+                print("  " + shown, flush=True)
     if proc.returncode != 0:
         raise SystemExit(f"command failed ({proc.returncode}); see {log}:\n{''.join(lines[-40:])}")
     return "".join(lines)
@@ -90,7 +106,8 @@ def _evaluate(name: str, checkpoint: Path, out: Path, plan: Plan) -> dict[str, f
     _run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--policy.deploy_only=true",
           "--env.type=jepawam_fetch", f"--env.task={plan.tasks}", f"--env.image_size={IMAGE_SIZE}",
           f"--eval.n_episodes={plan.eval_episodes}", f"--eval.batch_size={min(plan.eval_episodes, 10)}",
-          "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}"], out / f"eval_{name}.log")
+          "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}",
+          f"--job_name=quickstart_{name}"], out / f"eval_{name}.log")
     info = json.loads((eval_dir / "eval_info.json").read_text())
     return {task: info["per_group"][task]["pc_success"] for task in split_tasks(plan.tasks)}
 
@@ -125,10 +142,13 @@ def demos_per_task(plan: Plan) -> dict[str, int]:
 
 
 def run(out: Path, plan: Plan) -> dict:
+    from transformers.utils import logging as transformers_logging
+
     from .sim.fetch_env import TASKS
     from .tiny import write_tiny_qwen, write_tiny_vjepa
 
     start = time.time()
+    transformers_logging.disable_progress_bar()  # writing and loading the stand-in Qwen: a bar per file
     backbones = out / "backbones"
     write_tiny_qwen(backbones / QWEN_DIR, corpus=[instruction for _, instruction in TASKS.values()], hidden_size=128,
                     init_std=0.3)
@@ -140,7 +160,8 @@ def run(out: Path, plan: Plan) -> dict:
 
     # The frozen encoder runs once per frame here instead of twice per sample on every training step.
     features = out / "features"
-    dataset_flags = [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={data}"]
+    dataset_flags = [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={data}",
+                     f"--dataset.video_backend={video_backend()}"]
     _run([str(BIN / "jepawam-cache"), *_policy_flags(backbones), *dataset_flags, f"--cache_dir={features}",
           "--batch_size=64", "--num_workers=1"], out / "cache.log")
 

@@ -41,9 +41,21 @@ def episodes_per_task(tasks: list[str], num_episodes: str) -> dict[str, int]:
     return dict(zip(tasks, map(int, counts), strict=True))
 
 
+def video_backend() -> str:
+    """The decoder LeRobot would fall back to, chosen without its noise: torchcodec needs FFmpeg's shared
+    libraries, and where they are absent LeRobot logs each failed load (one traceback per FFmpeg version) in every
+    process that builds a dataset before it settles on pyav."""
+    try:
+        import torchcodec.decoders  # noqa: F401
+    except (ImportError, OSError, RuntimeError):
+        return "pyav"
+    return "torchcodec"
+
+
 def record(episodes: dict[str, int], repo_id: str, root: Path, image_size: int = 128,
            episode_length: int = 50, dart_noise: float = 0.3, video: bool = True, seed: int = 0,
            overwrite: bool = False) -> dict[str, float]:
+    import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from .experts import expert_action
@@ -54,7 +66,8 @@ def record(episodes: dict[str, int], repo_id: str, root: Path, image_size: int =
             raise FileExistsError(f"{root} exists; pass --overwrite to replace it or choose another --root")
         shutil.rmtree(root)
     dataset = LeRobotDataset.create(repo_id, fps=25, features=dataset_features(image_size, video), root=root,
-                                    use_videos=video)
+                                    use_videos=video, video_backend=video_backend())
+    datasets.disable_progress_bars()  # one "Map" bar per saved episode, inside the per-task bar
     rng = np.random.default_rng(seed)
     rates = {}
     for task, num_episodes in episodes.items():

@@ -12,9 +12,14 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless software rendering; must precede the mujoco import
 
+import farama_notifications
 import gymnasium as gym
 import mujoco
 import numpy as np
+
+# gymnasium-robotics 1.4.2 prints a notice about its Adroit envs' rewards on import; these tasks use only Fetch.
+farama_notifications.notifications.pop("gymnasium_robotics", None)
+
 from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
 from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
 from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
