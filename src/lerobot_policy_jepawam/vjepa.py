@@ -173,7 +173,20 @@ class VJEPAEncoder(nn.Module):
     def embed_dim(self) -> int:
         return self.spec.embed_dim
 
-    def forward(self, pixels: Tensor) -> Tensor:
+    def forward(self, pixels: Tensor, keep: Tensor | None = None) -> Tensor:
+        """`keep` (B, K) token indices runs the blocks over those tokens alone, at their own positions: the
+        context encoder of V-JEPA's masked pretraining (`encoder_pretraining.py`)."""
+        x, grid = self.embed(pixels)
+        cos, sin = self.rope.angles(*grid, pixels.device)
+        if keep is not None:
+            x = x.gather(1, keep[..., None].expand(-1, -1, x.shape[-1]))
+            cos, sin = cos[keep][:, None], sin[keep][:, None]  # (B, 1, K, dims): per sample, broadcast over heads
+        for block in self.blocks:
+            x = block(x, cos, sin)
+        return self.norms_block[-1](x)
+
+    def embed(self, pixels: Tensor) -> tuple[Tensor, tuple[int, int, int]]:
+        """Pixels -> patch tokens (B, N, D) with their modality embedding, and the (frames, rows, cols) grid."""
         if pixels.ndim != 5 or pixels.shape[1] != 3:
             raise ValueError(f"V-JEPA expects (B, 3, T, H, W) pixels, got {tuple(pixels.shape)}")
         _, _, frames, height, width = pixels.shape
@@ -186,10 +199,7 @@ class VJEPAEncoder(nn.Module):
         else:
             raise ValueError(f"V-JEPA takes 1 frame or a multiple of {self.spec.tubelet_size}, got {frames}")
         p = self.spec.patch_size
-        cos, sin = self.rope.angles(temporal, height // p, width // p, pixels.device)
-        for block in self.blocks:
-            x = block(x, cos, sin)
-        return self.norms_block[-1](x)
+        return x, (temporal, height // p, width // p)
 
 
 def _init_weights(module: nn.Module) -> None:
