@@ -56,7 +56,7 @@ def test_transition_gradient_reaches_predictor_not_encoder(make_config):
     model = policy.model
     batch = make_batch()
     z_t, target = model.encode(*camera_frames(policy.config, batch))
-    q_wm, _ = model.condition(z_t, batch["task"])
+    q_wm, *_ = model.condition(z_t, batch["task"])
     patch_cosine_distance(model.transition_head(q_wm), target).backward()
     lora = [p for n, p in model.predictor.llm.named_parameters() if "lora_B" in n]
     assert lora and all(p.grad is not None and p.grad.abs().sum() > 0 for p in lora)
@@ -79,9 +79,9 @@ def test_placeholder_readout_is_independent_of_padding(make_config):
     visual = torch.randn(2, 32, 64)
     ids, mask = predictor.tokenize([short, long_], torch.device("cpu"))
     assert mask[0].sum() < mask[1].sum()  # the short prompt really is right-padded
-    q_batch, c_batch = predictor(visual, ids, mask)
+    q_batch, c_batch, _ = predictor(visual, ids, mask)
     ids1, mask1 = predictor.tokenize([short], torch.device("cpu"))
-    q_alone, c_alone = predictor(visual[:1], ids1, mask1)
+    q_alone, c_alone, _ = predictor(visual[:1], ids1, mask1)
     torch.testing.assert_close(c_batch[:1], c_alone, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(q_batch[:1], q_alone, atol=1e-5, rtol=1e-5)
     assert c_batch.shape == (2, 64, 64) and q_batch.shape == (2, 32, 64)
@@ -132,7 +132,7 @@ def test_deployment_runs_neither_target_nor_transition_head(make_config, monkeyp
     import lerobot_policy_jepawam.modeling_jepawam as modeling
 
     policy = _policy(make_config).eval()
-    monkeypatch.setattr(modeling, "joint_target", lambda *a, **k: pytest.fail("target encoded at deployment"))
+    monkeypatch.setattr(modeling, "transition_target", lambda *a, **k: pytest.fail("target encoded at deployment"))
     policy.model.transition_head.register_forward_pre_hook(lambda *a: pytest.fail("transition head ran"))
     obs = observation(make_batch())
     before = copy.deepcopy(obs)

@@ -10,7 +10,7 @@ is the state dropout of the authors' head and x-prediction (the paper's RoboTwin
 """
 
 from collections import OrderedDict
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 
 import torch
 import torch.nn.functional as F
@@ -72,13 +72,17 @@ class FlowMatchingActionExpert(nn.Module):
         out = self.model(hidden_states=tokens, encoder_hidden_states=context, timestep=bucket)
         return self.action_decoder(out[:, -noisy.shape[1]:])
 
-    def loss(self, context: Tensor, state: Tensor, actions: Tensor, action_is_pad: Tensor | None) -> Tensor:
-        """L_act: MSE to the velocity a - eps (or to a under x-prediction), over unpadded chunk steps."""
+    def loss(self, context: Tensor, state: Tensor, actions: Tensor, action_is_pad: Tensor | None,
+             context_mask: Tensor | None = None) -> Tensor:
+        """L_act: MSE to the velocity a - eps (or to a under x-prediction), over unpadded chunk steps.
+        `context_mask` (B, S): the context positions cross-attention may read (`full_hidden`); None: all."""
         noise = torch.randn_like(actions)
         t = self.sample_time(actions.shape[0], actions.device).to(actions.dtype)
         noisy = (1 - t[:, None, None]) * noise + t[:, None, None] * actions
         target = actions - noise if self.prediction == "velocity" else actions
-        err = F.mse_loss(self._output(noisy, t, state, context).float(), target.float(), reduction="none")
+        with self._fixed_condition(context, context_mask) if context_mask is not None else nullcontext():
+            output = self._output(noisy, t, state, context)
+        err = F.mse_loss(output.float(), target.float(), reduction="none")
         if action_is_pad is None:
             return err.mean()
         valid = (~action_is_pad).unsqueeze(-1).to(err.dtype)
@@ -91,28 +95,30 @@ class FlowMatchingActionExpert(nn.Module):
         # x-prediction: the flow's velocity toward the predicted clean chunk, (x̂ - a_t) / (1 - t).
         return (out - noisy) / (1 - t)[:, None, None]
 
-    def sample(self, context: Tensor, state: Tensor, noise: Tensor | None = None) -> Tensor:
+    def sample(self, context: Tensor, state: Tensor, noise: Tensor | None = None,
+               context_mask: Tensor | None = None) -> Tensor:
         """Euler integration from noise (t = 0) to actions (t = 1) in `num_inference_steps` steps."""
         b = context.shape[0]
         x = noise if noise is not None else torch.randn(b, self.horizon, self.action_dim, device=context.device)
         x = x.to(context.dtype)
         dt = 1.0 / self.num_inference_steps
-        with self._fixed_condition(context):
+        with self._fixed_condition(context, context_mask):
             for k in range(self.num_inference_steps):
                 t = torch.full((b,), k * dt, device=context.device, dtype=x.dtype)
                 x = x + dt * self.velocity(x, t, state, context)
         return x
 
     @contextmanager
-    def _fixed_condition(self, context: Tensor):
+    def _fixed_condition(self, context: Tensor, mask: Tensor | None):
         """C_t is the same for every Euler step of a chunk: project it to each cross-attention layer's keys
-        and values once, not once per step."""
+        and values once, not once per step. The DiT's own attention takes no key mask, so a masked context is
+        always read through these."""
         layers = [block.attn1 for block in self.model.transformer_blocks if block.is_cross_attention]
         saved = [attn.processor for attn in layers]
         for attn in layers:
             key, value = (proj(context).unflatten(-1, (attn.heads, -1)).transpose(1, 2)
                           for proj in (attn.to_k, attn.to_v))
-            attn.processor = _FixedKeyValueAttention(key, value)
+            attn.processor = _FixedKeyValueAttention(key, value, None if mask is None else mask[:, None, None])
         try:
             yield
         finally:
@@ -123,10 +129,11 @@ class FlowMatchingActionExpert(nn.Module):
 class _FixedKeyValueAttention:
     """A diffusers attention processor (SDPA, as the default one) over precomputed keys and values."""
 
-    def __init__(self, key: Tensor, value: Tensor):
-        self.key, self.value = key, value
+    def __init__(self, key: Tensor, value: Tensor, mask: Tensor | None):
+        self.key, self.value, self.mask = key, value, mask  # mask: (B, 1, 1, S), True where a key may be read
 
     def __call__(self, attn, hidden_states: Tensor, encoder_hidden_states=None, attention_mask=None, **kwargs):
         query = attn.to_q(hidden_states).unflatten(-1, (attn.heads, -1)).transpose(1, 2)
-        out = F.scaled_dot_product_attention(query, self.key, self.value).transpose(1, 2).flatten(2)
+        out = F.scaled_dot_product_attention(query, self.key, self.value, attn_mask=self.mask)
+        out = out.transpose(1, 2).flatten(2)
         return attn.to_out[1](attn.to_out[0](out))

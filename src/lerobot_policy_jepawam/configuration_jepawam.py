@@ -61,6 +61,13 @@ PRESETS: dict[str, dict] = {
     },
 }
 
+# The paper's design ablations, each a field's choices; the first is JEPA-WAM's.
+ABLATIONS: dict[str, tuple[str, ...]] = {
+    "transition_target": ("joint", "future", "endpoint_diff"),
+    "alignment": ("token", "irepa"),
+    "action_conditioning": ("placeholders", "full_hidden"),
+}
+
 
 @PreTrainedConfig.register_subclass("jepa_wam")
 @dataclass
@@ -103,9 +110,21 @@ class JepaWamConfig(PreTrainedConfig):
     action_placeholder_token_id: int = 151386
     max_prompt_tokens: int = 128
 
-    # Transition head G_phi and the weight of its loss.
+    # Transition head G_phi and the weight of its loss. 0 is the paper's "V-JEPA only" ablation: no transition
+    # prediction at all (no head, no target encoded, no future frame loaded, a feature cache of Z_t alone).
     transition_hidden_dim: int = 2048
     transition_loss_weight: float = 0.5
+    # The paper's design ablations (appendix "Design Ablations"); the defaults are JEPA-WAM, see `ABLATIONS`.
+    # transition_target "future": E_J(O_t+δ), "endpoint_diff": E_J(O_t+δ) - E_J(O_t), both through the image path.
+    transition_target: str = "joint"
+    # The predictor layer whose visual hidden states G_phi reads: None is the last, after the final norm;
+    # 16 is "Lower-16 align." (the output of decoder layer 16, before any norm).
+    transition_layer: int | None = None
+    # "irepa": a 3x3 convolution over each view's token grid replaces the token-wise G_phi, and the target is
+    # normalised over each view's grid ("iREPA align.").
+    alignment: str = "token"
+    # "full_hidden": no placeholders; the DiT cross-attends the whole final hidden sequence, padding masked.
+    action_conditioning: str = "placeholders"
 
     # DiT-L flow-matching action expert (StarVLA / GR00T layout).
     action_expert_layers: int = 16
@@ -151,6 +170,12 @@ class JepaWamConfig(PreTrainedConfig):
         self._apply_preset()
         if self.vjepa_preset not in VJEPA_PRESETS:
             raise ValueError(f"`vjepa_preset` must be one of {sorted(VJEPA_PRESETS)}, got {self.vjepa_preset!r}")
+        for name, choices in ABLATIONS.items():
+            if getattr(self, name) not in choices:
+                raise ValueError(f"`{name}` must be one of {choices}, got {getattr(self, name)!r}")
+        if self.transition_layer is not None and self.transition_layer < 1:
+            raise ValueError(f"`transition_layer` counts Qwen's decoder layers from 1 (None: the last, after the "
+                             f"final norm), got {self.transition_layer}")
         if self.action_prediction not in ("velocity", "x"):
             raise ValueError(f"`action_prediction` must be 'velocity' or 'x', got {self.action_prediction!r}")
         if self.dtype not in ("bfloat16", "float16", "float32"):

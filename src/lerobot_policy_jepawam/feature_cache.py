@@ -7,7 +7,7 @@ reads them back by the dataset's global frame `index` when `--policy.feature_cac
     DIR/meta.json                 what the features are of (encoder weights hash, resolution, preprocessing,
                                   δ, camera order, dataset) — a mismatch is refused, never used
     DIR/current/00000.npy ...     Z_t per frame, (frames, V, N, D), fp16 or bf16, memory-mapped
-    DIR/target/00000.npy ...      Y_{t,t+δ} per frame, same layout
+    DIR/target/00000.npy ...      Y_{t,t+δ} per frame, same layout (or the ablated `transition_target` it names)
 
 Shards are written to a temporary name and renamed when complete, so an interrupted run resumes by
 skipping the shards that exist. Frames come through the policy's own preprocessor and LeRobot's
@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .representation import encode_current, joint_target
+from .representation import encode_current, transition_target as encode_target
 from .vjepa import PREPROCESSING, VJEPAEncoder
 
 logger = logging.getLogger(__name__)
@@ -49,7 +49,7 @@ def encoder_fingerprint(encoder: VJEPAEncoder) -> str:
 
 
 def describe(encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int, contents: tuple[str, ...],
-             dataset_meta=None) -> dict:
+             dataset_meta=None, *, transition_target: str = "joint") -> dict:
     """The fields a cache must agree on with the training run that reads it (the dataset's, when known)."""
     spec = encoder.spec
     description = {
@@ -62,6 +62,8 @@ def describe(encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int, 
         "camera_keys": list(camera_keys),
         "contents": list(contents),
     }
+    if "target" in contents:
+        description["transition_target"] = transition_target
     if dataset_meta is not None:
         description["dataset"] = {"repo_id": dataset_meta.repo_id, "total_frames": dataset_meta.total_frames,
                                   "fps": dataset_meta.fps}
@@ -69,10 +71,11 @@ def describe(encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int, 
 
 
 def open_checked(directory: str | Path, encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int,
-                 contents: tuple[str, ...], dataset_meta=None) -> "FeatureCache":
+                 contents: tuple[str, ...], dataset_meta=None, *, transition_target: str = "joint") -> "FeatureCache":
     """The cache a training run reads, after refusing it if it was made with other settings."""
     cache = FeatureCache(directory)
-    cache.check(describe(encoder, camera_keys, future_offset, contents, dataset_meta))
+    cache.check(describe(encoder, camera_keys, future_offset, contents, dataset_meta,
+                         transition_target=transition_target))
     return cache
 
 
@@ -200,7 +203,8 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
                     if "current" in out:
                         features["current"] = encode_current(encoder, current)
                     if "target" in out:
-                        features["target"] = joint_target(encoder, current, future.to(device))
+                        features["target"] = encode_target(encoder, description["transition_target"], current,
+                                                           future.to(device), features.get("current"))
                 for content, value in features.items():
                     value = value.reshape(len(rows), views, patches, -1).to("cpu", torch_dtype)
                     out[content][rows] = value.view(torch.int16).numpy() if dtype == "bfloat16" else value.numpy()
@@ -221,6 +225,7 @@ class _Plan:
     camera_keys: list[str]
     contents: tuple[str, ...]
     frames: Callable[[dict], tuple[Tensor, Tensor | None]]
+    transition_target: str = "joint"
 
 
 def _plan(policy_cfg) -> _Plan:
@@ -242,7 +247,7 @@ def _plan(policy_cfg) -> _Plan:
 
     contents = CONTENTS if policy_cfg.transition_loss_weight > 0 else ("current",)
     return _Plan(_jepa_wam_encoder(policy_cfg), list(policy_cfg.camera_keys), contents,
-                 lambda batch: camera_frames(policy_cfg, batch))
+                 lambda batch: camera_frames(policy_cfg, batch), policy_cfg.transition_target)
 
 
 def _jepa_wam_encoder(policy_cfg) -> VJEPAEncoder:
@@ -346,7 +351,8 @@ def _parse_and_run():
             policy_cfg, pretrained_path=policy_cfg.pretrained_path, dataset_stats=meta.stats,
             preprocessor_overrides={"device_processor": {"device": device}})
         plan = _plan(policy_cfg)
-        description = describe(plan.encoder, plan.camera_keys, policy_cfg.future_offset, plan.contents, meta)
+        description = describe(plan.encoder, plan.camera_keys, policy_cfg.future_offset, plan.contents, meta,
+                               transition_target=plan.transition_target)
         frames = _frame_batches(dataset, preprocessor, plan, cfg.batch_size, cfg.num_workers)
         build(cfg.cache_dir, description, plan.encoder, frames, shard_size=cfg.shard_size, dtype=cfg.dtype,
               device=device)

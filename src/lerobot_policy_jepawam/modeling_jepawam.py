@@ -8,7 +8,8 @@ One batch, top to bottom (`JepaWamModel.encode`, then `JepaWamModel.forward`):
     (O_t, O_t+δ) ──V-JEPA video path──> Y_{t,t+δ} (stop-gradient target) ─────────────────┘
 
     L = L_act + λ_wm L_wm.  At deployment only the upper path up to the DiT runs. With a feature cache
-    (`feature_cache.py`) training reads Z_t and Y from disk instead of running V-JEPA.
+    (`feature_cache.py`) training reads Z_t and Y from disk instead of running V-JEPA. The paper's design
+    ablations (`configuration_jepawam.ABLATIONS`) swap Y, G_phi and what conditions the DiT.
 """
 
 import ctypes
@@ -31,8 +32,8 @@ from .action_expert import FlowMatchingActionExpert
 from .configuration_jepawam import JepaWamConfig
 from .feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
-from .representation import encode_current, joint_target, warn_if_offset_exceeds_episodes
-from .transition_head import TransitionHead, patch_cosine_distance
+from .representation import encode_current, transition_target, warn_if_offset_exceeds_episodes
+from .transition_head import build_transition_head
 from .vjepa import build_encoder, load_pretrained
 
 logger = logging.getLogger(__name__)
@@ -65,7 +66,8 @@ class JepaWamModel(nn.Module):
                                          load_vlm=from_checkpoint_dir is None)
         hold_frozen_weights(self.predictor, compute)
         d_llm = self.predictor.hidden_size
-        self.transition_head = TransitionHead(d_llm, config.transition_hidden_dim, self.encoder.embed_dim)
+        self.transition_head = build_transition_head(config, d_llm, self.encoder.embed_dim, self.encoder.spec.grid)
+        self.target_kind = config.transition_target
         self.action_expert = FlowMatchingActionExpert(config, condition_dim=d_llm)
 
     def train(self, mode: bool = True):
@@ -74,28 +76,30 @@ class JepaWamModel(nn.Module):
         return self
 
     def encode(self, images: Tensor, future_images: Tensor | None) -> tuple[Tensor, Tensor | None]:
-        """Frozen V-JEPA: Z_t from the current views (B, V, 3, H, W) alone, and the joint target when the
+        """Frozen V-JEPA: Z_t from the current views (B, V, 3, H, W) alone, and the `transition_target` when the
         future views are given, in a separate pass."""
         z_t = encode_current(self.encoder, images)
-        return z_t, None if future_images is None else joint_target(self.encoder, images, future_images)
+        if future_images is None:
+            return z_t, None
+        return z_t, transition_target(self.encoder, self.target_kind, images, future_images, z_t)
 
-    def condition(self, z_t: Tensor, tasks: list[str]) -> tuple[Tensor, Tensor]:
-        """Z_t + instructions -> (Q_t^wm, C_t)."""
+    def condition(self, z_t: Tensor, tasks: list[str]) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Z_t + instructions -> (Q_t^wm, C_t, C_t's key mask: None but under `full_hidden`)."""
         input_ids, prompt_mask = self.predictor.tokenize(tasks, z_t.device)
         return self.predictor(z_t, input_ids, prompt_mask)
 
     def forward(self, z_t: Tensor, target: Tensor | None, state: Tensor, tasks: list[str], actions: Tensor,
                 action_is_pad: Tensor | None) -> dict[str, Tensor]:
-        q_wm, c_t = self.condition(z_t, tasks)
-        losses = {"action_loss": self.action_expert.loss(c_t, state, actions, action_is_pad)}
+        q_wm, c_t, c_mask = self.condition(z_t, tasks)
+        losses = {"action_loss": self.action_expert.loss(c_t, state, actions, action_is_pad, c_mask)}
         if target is not None:
-            losses["transition_loss"] = patch_cosine_distance(self.transition_head(q_wm), target)
+            losses["transition_loss"] = self.transition_head.loss(q_wm, target)
         return losses
 
     @torch.no_grad()
     def sample_actions(self, images: Tensor, state: Tensor, tasks: list[str], noise: Tensor | None) -> Tensor:
-        _, c_t = self.condition(encode_current(self.encoder, images), tasks)
-        return self.action_expert.sample(c_t, state, noise)
+        _, c_t, c_mask = self.condition(encode_current(self.encoder, images), tasks)
+        return self.action_expert.sample(c_t, state, noise, c_mask)
 
 
 def camera_frames(config: JepaWamConfig, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
@@ -282,7 +286,7 @@ class JepaWamPolicy(PreTrainedPolicy):
         if self._feature_cache is None:
             self._feature_cache = open_checked(self.config.feature_cache, self.model.encoder, self.config.camera_keys,
                                                self.config.future_offset, CONTENTS if with_target else ("current",),
-                                               self._dataset_meta)
+                                               self._dataset_meta, transition_target=self.config.transition_target)
         device = self.rng_seed.device
         z_t = self._feature_cache.lookup("current", index, device)
         return z_t, self._feature_cache.lookup("target", index, device) if with_target else None

@@ -10,6 +10,10 @@ so the placeholders are always the last 64 positions. The authors read those pos
 arange position ids and pads attended, so a shorter instruction in a padded batch shifted its
 placeholders' RoPE positions and let them read pad tokens. Here pads are masked out of attention and
 position ids count only real tokens, so every sample sees exactly the sequence it would see alone.
+
+Two of the paper's ablations change the readout: `transition_layer` reads Q_t^wm from an earlier decoder
+layer, and `action_conditioning="full_hidden"` drops the placeholders and hands the action expert the whole
+final sequence with its padding mask instead of C_t.
 """
 
 import logging
@@ -76,14 +80,21 @@ class SharedPredictor(nn.Module):
         hidden = llm.config.hidden_size
         self.tokenizer = tokenizer
         self.max_prompt_tokens = config.max_prompt_tokens
-        self.num_placeholders = config.num_action_placeholders
-        if not 0 <= config.action_placeholder_token_id < llm.get_input_embeddings().num_embeddings:
+        self.full_hidden = config.action_conditioning == "full_hidden"
+        self.num_placeholders = 0 if self.full_hidden else config.num_action_placeholders
+        vocab = llm.get_input_embeddings().num_embeddings
+        if not self.full_hidden and not 0 <= config.action_placeholder_token_id < vocab:
             raise ValueError(
                 f"`action_placeholder_token_id` {config.action_placeholder_token_id} is outside Qwen's "
-                f"vocabulary ({llm.get_input_embeddings().num_embeddings} rows)"
+                f"vocabulary ({vocab} rows)"
             )
-        self.register_buffer("placeholder_ids", torch.full((config.num_action_placeholders,),
+        self.register_buffer("placeholder_ids", torch.full((self.num_placeholders,),
                                                            config.action_placeholder_token_id), persistent=False)
+        self.transition_layer = config.transition_layer
+        if self.transition_layer is not None and self.transition_layer > llm.config.num_hidden_layers:
+            raise ValueError(f"`transition_layer` {self.transition_layer} is past Qwen's "
+                             f"{llm.config.num_hidden_layers} decoder layers: choose 1 to "
+                             f"{llm.config.num_hidden_layers}, or leave it unset for the last")
         self.projector = nn.Sequential(nn.Linear(visual_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden))
         if config.vlm_checkpoint:
             if load_vlm:  # a JEPA-WAM checkpoint being restored already holds these weights
@@ -122,8 +133,10 @@ class SharedPredictor(nn.Module):
             )
         return enc.input_ids.to(device), enc.attention_mask.to(device)
 
-    def forward(self, visual: Tensor, input_ids: Tensor, prompt_mask: Tensor) -> tuple[Tensor, Tensor]:
-        """visual (B, Nv, Dv) -> (Q_t^wm: (B, Nv, d), C_t: (B, 64, d)), both post final RMSNorm."""
+    def forward(self, visual: Tensor, input_ids: Tensor, prompt_mask: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """visual (B, Nv, Dv) -> Q_t^wm (B, Nv, d) and the action condition with its key mask: C_t (B, 64, d)
+        and None, or under `full_hidden` the whole sequence (B, S, d) and its (B, S) mask of real tokens. All post
+        final RMSNorm, except Q_t^wm read from an earlier `transition_layer`."""
         b, n_vis = visual.shape[:2]
         embed = self.llm.get_input_embeddings()
         prompt = embed(input_ids)
@@ -133,8 +146,14 @@ class SharedPredictor(nn.Module):
         ones = prompt_mask.new_ones
         mask = torch.cat([prompt_mask[:, :1], ones(b, n_vis), prompt_mask[:, 1:], ones(b, self.num_placeholders)], 1)
         positions = (mask.cumsum(1) - 1).clamp_min(0)
-        hidden = self.llm(inputs_embeds=sequence, attention_mask=mask, position_ids=positions).last_hidden_state
-        return hidden[:, 1 : 1 + n_vis], hidden[:, -self.num_placeholders :]
+        out = self.llm(inputs_embeds=sequence, attention_mask=mask, position_ids=positions,
+                       output_hidden_states=self.transition_layer is not None)
+        hidden = out.last_hidden_state
+        # hidden_states[k] is decoder layer k's output (hidden_states[0]: the embeddings, [-1]: after the norm).
+        q_wm = (hidden if self.transition_layer is None else out.hidden_states[self.transition_layer])[:, 1 : 1 + n_vis]
+        if self.full_hidden:
+            return q_wm, hidden, mask.bool()
+        return q_wm, hidden[:, -self.num_placeholders :], None
 
 
 def save_qwen_files(predictor: SharedPredictor, directory: Path) -> None:

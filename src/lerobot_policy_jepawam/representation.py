@@ -3,6 +3,7 @@
 Both are frozen encodings in the same fixed camera and patch order, so the transition head's output at
 visual position n is compared with target token n. They are computed in separate encoder passes: Z_t
 from O_t alone (it feeds the action pathway), Y from the 2-frame clip (it is only ever a loss target).
+`transition_target` also builds the paper's two ablated targets from single frames.
 """
 
 import logging
@@ -40,6 +41,24 @@ def joint_target(encoder: VJEPAEncoder, current: Tensor, future: Tensor) -> Tens
     size = encoder.spec.img_size
     clip = torch.stack([preprocess(current, size), preprocess(future, size)], dim=3)  # (B, V, 3, 2, S, S)
     return encoder(clip.flatten(0, 1)).reshape(b, v * encoder.spec.num_patches, encoder.embed_dim).detach()
+
+
+@torch.no_grad()
+def transition_target(encoder: VJEPAEncoder, kind: str, current: Tensor, future: Tensor,
+                      z_t: Tensor | None = None) -> Tensor:
+    """The target of `transition_target` = kind, (B, V * N, D): "joint" is Y_{t,t+δ}; the ablations encode each
+    frame alone through the image path, "future" E_J(O_t+δ) and "endpoint_diff" E_J(O_t+δ) - E_J(O_t).
+    `z_t`: E_J(O_t) when the caller has already encoded it."""
+    if kind == "joint":
+        return joint_target(encoder, current, future)
+    if future.shape != current.shape:
+        raise ValueError(f"future frames {tuple(future.shape)} must match current frames {tuple(current.shape)}")
+    future_tokens = encode_current(encoder, future)
+    if kind == "future":
+        return future_tokens
+    if kind == "endpoint_diff":
+        return future_tokens - (encode_current(encoder, current) if z_t is None else z_t)
+    raise ValueError(f"unknown `transition_target` {kind!r}: choose joint, future or endpoint_diff")
 
 
 def warn_if_offset_exceeds_episodes(future_offset: int, dataset_meta) -> None:
