@@ -4,11 +4,13 @@ and the env `jepawam_fetch`. Model and simulator code load on demand.
 
 The pi05_jepa processor module is imported too: its registered step must be known before a saved
 pipeline (lerobot-eval, resume) is loaded, and it costs nothing more than the pi05 modules that
-`lerobot.policies` imports anyway."""
+`lerobot.policies` imports anyway. So is the gripper step of policies imported from the authors' release."""
 
 from .configuration_jepawam import JepaWamConfig
 from .configuration_pi05jepa import PI05JepaConfig
 from .processor_pi05jepa import Pi05JepaSplitFutureFrameStep
+from .release_processor import ReleaseGripperStep
 from .sim.config import JepaWamFetchEnvConfig
 
-__all__ = ["JepaWamConfig", "JepaWamFetchEnvConfig", "PI05JepaConfig", "Pi05JepaSplitFutureFrameStep"]
+__all__ = ["JepaWamConfig", "JepaWamFetchEnvConfig", "PI05JepaConfig", "Pi05JepaSplitFutureFrameStep",
+           "ReleaseGripperStep"]

@@ -102,6 +102,11 @@ class JepaWamConfig(PreTrainedConfig):
     # The authors' placeholder: 64 copies of this (frozen) Qwen embedding row, told apart by position.
     action_placeholder_token_id: int = 151386
     max_prompt_tokens: int = 128
+    # The authors' prompt ends with `<|im_end|><|endoftext|>`. Their training masks that `<|endoftext|>` (it is Qwen's
+    # pad token) while it still counts in the positions; their `predict_action`, which gave the paper's LIBERO
+    # numbers, attends it. True appends it, attended, as their deployment does (`jepawam-import` sets it for their
+    # released policy); False, for training from scratch, drops the token.
+    prompt_end_of_text: bool = False
 
     # Transition head G_phi and the weight of its loss.
     transition_hidden_dim: int = 2048

@@ -25,12 +25,13 @@ SYSTEM_PROMPT = "You are Qwen, created by Alibaba Cloud. You are a helpful assis
 LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
 
 
-def build_prompt(instruction: str) -> str:
-    """The authors' Qwen chat prompt (their trailing pad token is dropped: it was masked in training)."""
+def build_prompt(instruction: str, end_of_text: bool = False) -> str:
+    """The authors' Qwen chat prompt. Their trailing pad token is dropped unless `end_of_text` (config
+    `prompt_end_of_text`): it was masked in their training but attended by their deployment."""
     return (
         f"<|im_start|>system\n{SYSTEM_PROMPT}<|im_end|>\n"
         f"<|im_start|>user\nWhat action should the robot take to {instruction.strip().lower()}?<|im_end|>\n"
-        "<|im_start|>assistant\n <|im_end|>"
+        "<|im_start|>assistant\n <|im_end|>" + ("<|endoftext|>" if end_of_text else "")
     )
 
 
@@ -76,6 +77,7 @@ class SharedPredictor(nn.Module):
         hidden = llm.config.hidden_size
         self.tokenizer = tokenizer
         self.max_prompt_tokens = config.max_prompt_tokens
+        self.prompt_end_of_text = config.prompt_end_of_text
         self.num_placeholders = config.num_action_placeholders
         if not 0 <= config.action_placeholder_token_id < llm.get_input_embeddings().num_embeddings:
             raise ValueError(
@@ -112,7 +114,8 @@ class SharedPredictor(nn.Module):
                     f"`task` #{i} is {task!r}: JEPA-WAM needs a language instruction for every sample "
                     "(the dataset's task string, or the env's `task_description`)."
                 )
-        enc = self.tokenizer([build_prompt(t) for t in tasks], padding="longest", padding_side="right",
+        prompts = [build_prompt(t, self.prompt_end_of_text) for t in tasks]
+        enc = self.tokenizer(prompts, padding="longest", padding_side="right",
                              return_tensors="pt")
         if enc.input_ids.shape[1] > self.max_prompt_tokens:
             longest = int(enc.attention_mask.sum(1).argmax())
