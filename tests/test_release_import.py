@@ -165,6 +165,11 @@ def test_imported_policy_carries_the_release(imported):
     assert (c.action_expert_layers, c.action_expert_heads, c.action_expert_head_dim, c.vjepa_preset) == (2, 32, 2,
                                                                                                         "vit_tiny")
     assert c.prompt_end_of_text and c.vjepa_checkpoint is None and (c.state_dim, c.action_dim) == (8, 7)
+    # Their predict_action: the prompt ends `<|im_end|><|endoftext|>`, both attended.
+    tok = policy.model.predictor.tokenizer
+    ids, mask = policy.model.predictor.tokenize(["Go", "put the bowl on the plate"], torch.device("cpu"))
+    end = tok.convert_tokens_to_ids(["<|im_end|>", "<|endoftext|>"])
+    assert ids[1, -2:].tolist() == end and mask[1].all() and ids[0, mask[0].sum() - 2:mask[0].sum()].tolist() == end
     params = dict(policy.named_parameters())
     assert torch.equal(params["model.encoder.blocks.1.attn.qkv.weight"],
                        groups["vision_backbone"]["featurizer.blocks.1.attn.qkv.weight"].float())
