@@ -165,6 +165,7 @@ def test_imported_policy_carries_the_release(imported):
     assert (c.action_expert_layers, c.action_expert_heads, c.action_expert_head_dim, c.vjepa_preset) == (2, 32, 2,
                                                                                                         "vit_tiny")
     assert c.prompt_end_of_text and c.vjepa_checkpoint is None and (c.state_dim, c.action_dim) == (8, 7)
+    assert c.vlm_checkpoint == RUN_VLA["base_vlm"]  # the run's record: marks the projector frozen, never read
     # Their predict_action: the prompt ends `<|im_end|><|endoftext|>`, both attended.
     tok = policy.model.predictor.tokenizer
     ids, mask = policy.model.predictor.tokenize(["Go", "put the bowl on the plate"], torch.device("cpu"))
@@ -281,3 +282,19 @@ def test_full_size_release_maps_onto_the_meta_policy(backbones, tmp_path):
     assert (c.transition_hidden_dim, c.num_future_tokens, c.action_placeholder_token_id) == (2048, 32, 151386)
     assert policy.model.predictor.llm.get_input_embeddings().num_embeddings == 151680
     assert all(p.is_meta for p in policy.parameters())
+
+
+def test_base_vlm_must_hold_the_releases_frozen_projector(backbones, tmp_path):
+    checkpoint, groups = write_release(tmp_path / "run", backbones)
+    base = tmp_path / "base_vlm"
+    (base / "checkpoints").mkdir(parents=True)
+    torch.save({"model": {"projector": groups["projector"], "llm_backbone": {}}}, base / "checkpoints" /
+               "latest-checkpoint.pt")
+    out = import_release(checkpoint, tmp_path / "out", "libero_goal_no_noops", base_vlm=base,
+                         qwen_model=str(backbones.qwen), constants=TINY_CONSTANTS)
+    assert PreTrainedConfig.from_pretrained(out).vlm_checkpoint == str(base / "checkpoints" / "latest-checkpoint.pt")
+    other = {k: v + 1 for k, v in groups["projector"].items()}
+    torch.save({"model": {"projector": other, "llm_backbone": {}}}, base / "checkpoints" / "latest-checkpoint.pt")
+    with pytest.raises(ValueError, match="projector differs"):
+        import_release(checkpoint, tmp_path / "out2", "libero_goal_no_noops", base_vlm=base,
+                       qwen_model=str(backbones.qwen), constants=TINY_CONSTANTS)

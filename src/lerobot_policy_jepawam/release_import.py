@@ -271,7 +271,7 @@ def import_release(checkpoint: str | Path, output_dir: str | Path, unnorm_key: s
     groups = load_release_groups(checkpoint, allow_pickle)
     # The projector was frozen from the base VLM; the policy freezes it too when `vlm_checkpoint` is set, which a
     # restored checkpoint never reads. Without --base_vlm the run's own record of it is kept.
-    vlm = base_vlm_checkpoint(base_vlm, groups) if base_vlm else str(run_config.get("vla", {}).get("base_vlm"))
+    vlm = base_vlm_checkpoint(base_vlm, groups) if base_vlm else run_config.get("vla", {}).get("base_vlm")
     with tempfile.TemporaryDirectory() as qwen_dir:
         policy = build_release_policy(groups, run_config, qwen_model, Path(qwen_dir), preset, vlm, constants)
         policy.save_pretrained(output_dir)
