@@ -13,6 +13,11 @@ Their checkpoint saver's layout is reproduced (five groups, module prefixes stri
 `get_vla_action` and `_process_action`. Saved beside: the observation, the flow noise their head drew, the 64
 placeholder states it read, the env actions, their V-JEPA image and two-frame (target) features and their cosine
 head's prediction. Their data pipeline (TensorFlow, dlimp) and LIBERO are not needed and are stubbed.
+
+Made from their commit 537830b with this project's libraries (torch 2.11, transformers 5.5.4, peft 0.22, diffusers
+0.39, Pillow 12.3), not their pins (transformers 4.57, peft 0.13.2, diffusers 0.30.3). Not covered: their bf16
+V-JEPA (RoPE frequencies rounded to bf16 too), FlashAttention-2 training, batches > 1, resizing (the views are
+rendered at the model's resolution) and their TF/dlimp data pipeline.
 """
 
 import json
