@@ -155,18 +155,18 @@ def main() -> None:
         future = torch.flip(pixels, dims=[-1])  # any second frame: the target's 2-frame tubelet path
         image_features = vla.vision_backbone(pixels)
         target = vla.vision_backbone.encode_pair(torch.stack([pixels, future], dim=2))
-        cosine = vla.visual_token_cosine_head.align_dimension(torch.randn(1, 7, llm_dim := vla.llm_backbone.embed_dim,
-                                                                          generator=torch.Generator().manual_seed(2)))
+        cosine_input = torch.randn(1, 7, vla.llm_backbone.embed_dim, generator=torch.Generator().manual_seed(2))
+        cosine = vla.visual_token_cosine_head.align_dimension(cosine_input)
     tensors = {k: torch.as_tensor(np.ascontiguousarray(v)).contiguous() for k, v in obs.items()} | {
         "noise": captured["noise"], "placeholder_states": captured["placeholder_states"][0],
         "normalized_state": captured["normalized_state"][0], "env_actions": torch.as_tensor(env_actions),
         "pixels": pixels[0], "future_pixels": future[0], "image_features": image_features[0],
         "target_features": target[0].reshape(-1, target.shape[-1]),
-        "cosine_input": torch.randn(1, 7, llm_dim, generator=torch.Generator().manual_seed(2))[0],
+        "cosine_input": cosine_input[0],
         "cosine_prediction": cosine[0]}
     save_file({k: v.contiguous() for k, v in tensors.items()}, OUT / "expected.safetensors",
               metadata={"task": TASK, "unnorm_key": "libero_spatial_no_noops"})
-    print(f"wrote {OUT}: env actions {env_actions.shape}, placeholder states {tuple(tensors['placeholder_states'].shape)}")
+    print(f"wrote {OUT}: env actions {env_actions.shape}")
 
 
 if __name__ == "__main__":
