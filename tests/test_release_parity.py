@@ -69,7 +69,7 @@ def test_placeholder_states_match(release):
     policy, _, batch, expected = release
     images, _ = camera_frames(policy.config, batch)
     with torch.no_grad():
-        _, c_t = policy.model.condition(encode_current(policy.model.encoder, images), batch["task"])
+        _, c_t, _ = policy.model.condition(encode_current(policy.model.encoder, images), batch["task"])
     torch.testing.assert_close(c_t[0], expected["placeholder_states"], **TOL)
 
 
