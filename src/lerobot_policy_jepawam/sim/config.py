@@ -12,6 +12,18 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 CAMERA_NAMES = ("front", "side")
 TASK_NAMES = ("reach", "push", "pick_place")
 STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
+# LIBERO-Plus's dimensions, in its table's column order; each has severity levels 1-3 (sim/perturbations.py).
+PERTURBATIONS = ("camera", "robot", "language", "light", "background", "noise", "layout")
+PERTURBATION_LEVELS = (1, 2, 3)
+
+
+def check_perturbation(dimension: str | None, level: int) -> None:
+    if dimension is not None and dimension not in PERTURBATIONS:
+        raise ValueError(f"unknown `env.perturbation` {dimension!r}: choose from {PERTURBATIONS} (or leave it unset)")
+    if level not in PERTURBATION_LEVELS:
+        raise ValueError(f"`env.perturbation_level` must be one of {PERTURBATION_LEVELS}, got {level!r}")
+    if dimension is None and level != 1:
+        raise ValueError("`env.perturbation_level` needs `env.perturbation` (e.g. --env.perturbation=light)")
 
 
 def split_tasks(tasks: str | None) -> list[str]:
@@ -27,6 +39,9 @@ class JepaWamFetchEnvConfig(EnvConfig):
     fps: int = 25
     image_size: int = 128
     episode_length: int = 50
+    # Robustness evaluation, off by default: one of PERTURBATIONS at severity 1-3 (sim/perturbations.py).
+    perturbation: str | None = None
+    perturbation_level: int = 1
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -34,6 +49,7 @@ class JepaWamFetchEnvConfig(EnvConfig):
         for name in self.task_names:
             if name != "all" and name not in TASK_NAMES:
                 raise ValueError(f"unknown `env.task` {name!r}: choose from {TASK_NAMES}, a comma list, or 'all'")
+        check_perturbation(self.perturbation, self.perturbation_level)
         size = (self.image_size, self.image_size, 3)
         self.features = {f"pixels/{cam}": PolicyFeature(FeatureType.VISUAL, size) for cam in CAMERA_NAMES}
         self.features["agent_pos"] = PolicyFeature(FeatureType.STATE, (STATE_DIM,))
@@ -47,7 +63,8 @@ class JepaWamFetchEnvConfig(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {"image_size": self.image_size, "episode_length": self.episode_length}
+        return {"image_size": self.image_size, "episode_length": self.episode_length,
+                "perturbation": self.perturbation, "perturbation_level": self.perturbation_level}
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         from .fetch_env import FetchLanguageEnv

@@ -5,7 +5,8 @@ its task at random, so a multi-task policy must read the instruction to know whi
 The two fixed cameras look at the table from the front and from the side (the stock head and gripper
 cameras see little of it at the default pose). Rendering uses the fast settings that keep software
 OpenGL at a few ms per view: no multisampling, shadows or reflections. The goal marker is drawn twice its
-stock radius (a visual change only) so that it spans a few pixels at ~100 px.
+stock radius (a visual change only) so that it spans a few pixels at ~100 px. `perturbation` (off by default)
+applies one of LIBERO-Plus's seven robustness dimensions (sim/perturbations.py).
 """
 
 import os
@@ -20,6 +21,7 @@ from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
 from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
 
 from .config import CAMERA_NAMES, STATE_DIM
+from .perturbations import Perturbation
 
 TASKS = {
     "reach": (MujocoFetchReachEnv, "reach the red target with the gripper"),
@@ -38,7 +40,8 @@ EPISODE_LENGTH = 50
 class FetchLanguageEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
 
-    def __init__(self, task: str = "reach", image_size: int = 128, episode_length: int = EPISODE_LENGTH):
+    def __init__(self, task: str = "reach", image_size: int = 128, episode_length: int = EPISODE_LENGTH,
+                 perturbation: str | None = None, perturbation_level: int = 1):
         if task != "all" and task not in TASKS:
             raise ValueError(f"unknown task {task!r}: choose one of {sorted(TASKS)} or 'all'")
         self.task_choice = task
@@ -46,6 +49,8 @@ class FetchLanguageEnv(gym.Env):
         self._max_episode_steps = episode_length
         self._sims: dict = {}
         self._renderers: dict[str, mujoco.Renderer] = {}
+        self.perturbation = Perturbation(perturbation, perturbation_level) if perturbation else None
+        self.default_camera_poses = self.camera_poses = dict(CAMERAS)
         self.observation_space = gym.spaces.Dict({
             "pixels": gym.spaces.Dict({
                 cam: gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8) for cam in CAMERAS
@@ -57,7 +62,7 @@ class FetchLanguageEnv(gym.Env):
 
     def _select(self, task: str) -> None:
         if task not in self._sims:
-            sim = TASKS[task][0]()
+            sim = self.perturbation.make_sim(TASKS[task][0]) if self.perturbation else TASKS[task][0]()
             target = mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_SITE, "target0")
             sim.model.site_size[target] *= 2.0
             sim.model.vis.quality.offsamples = 0
@@ -73,8 +78,11 @@ class FetchLanguageEnv(gym.Env):
         super().reset(seed=seed)
         if self.task_choice == "all":
             self._select(list(TASKS)[int(self.np_random.integers(len(TASKS)))])
-        self._last, _ = self.sim.reset(seed=int(self.np_random.integers(2**31)))
+        seed = int(self.np_random.integers(2**31))
+        self._last, _ = self.sim.reset(seed=seed)
         self.steps = 0
+        if self.perturbation:
+            self._last = self.perturbation.reset(self, seed)
         return self._observation(), {"is_success": self.is_success(), "task": self.task}
 
     def step(self, action):
@@ -112,7 +120,7 @@ class FetchLanguageEnv(gym.Env):
         renderer = self._renderers[self.current]
         views = {}
         for camera in cameras:
-            azimuth, elevation, distance = CAMERAS[camera]
+            azimuth, elevation, distance = self.camera_poses[camera]
             cam = mujoco.MjvCamera()
             cam.type = mujoco.mjtCamera.mjCAMERA_FREE
             cam.lookat[:], cam.azimuth, cam.elevation, cam.distance = LOOKAT, azimuth, elevation, distance
@@ -120,6 +128,8 @@ class FetchLanguageEnv(gym.Env):
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             views[camera] = renderer.render().copy()
+            if self.perturbation:
+                views[camera] = self.perturbation.corrupt(views[camera], camera, self.steps)
         return views
 
     def privileged_state(self) -> dict:
