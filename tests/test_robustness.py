@@ -65,7 +65,7 @@ def test_camera_moves_the_rendered_camera_pose():
     assert np.linalg.norm(pose(env)[:3] - plain[:3]) > 0.05  # metres
 
 
-def test_robot_starts_the_gripper_displaced_and_leaves_the_block():
+def test_robot_starts_the_gripper_displaced_without_touching_the_block():
     env, plain, _ = _reset()
     block = env.privileged_state()["object"]
     env, moved, _ = _reset(perturbation="robot", perturbation_level=3)
@@ -96,8 +96,9 @@ def test_layout_spawns_outside_the_training_range_with_a_distractor(task):
         for xy in placed:
             offset = np.abs(xy - centre).max()
             assert TRAINING_RANGE + 0.04 * (level - 1) < offset <= TRAINING_RANGE + 0.04 * level + 1e-9
-        distractor = env.sim.data.body("distractor0").xpos
-        assert abs(distractor[2] - 0.425) < 0.01 and all(np.linalg.norm(distractor[:2] - xy) > 0.07 for xy in placed)
+        distractor = env.sim.data.body("distractor0").xpos  # on the table, inside the range, clear of both
+        assert abs(distractor[2] - 0.425) < 0.01 and np.abs(distractor[:2] - centre).max() <= TRAINING_RANGE
+        assert all(np.linalg.norm(distractor[:2] - xy) > 0.07 for xy in placed)
 
 
 @pytest.mark.parametrize("dimension", PERTURBATIONS)

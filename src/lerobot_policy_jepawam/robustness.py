@@ -82,7 +82,7 @@ def sweep(cfg: RobustnessConfig) -> list[dict]:
         preprocessor_overrides={"device_processor": {"device": str(policy.config.device)},
                                 "rename_observations_processor": {"rename_map": cfg.rename_map}})
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=cfg.env, policy_cfg=cfg.policy)
-    amp = torch.autocast(device_type=torch.device(policy.config.device).type) if cfg.policy.use_amp else nullcontext()
+    device_type = torch.device(policy.config.device).type
     results = []
     bar = tqdm(cfg.cells, desc="robustness", unit="cell")
     for dimension, level in bar:
@@ -91,19 +91,21 @@ def sweep(cfg: RobustnessConfig) -> list[dict]:
         env_cfg = replace(cfg.env, perturbation=None if level == 0 else dimension, perturbation_level=level or 1)
         start = time.perf_counter()
         envs = make_env(env_cfg, n_envs=cfg.eval.batch_size, use_async_envs=cfg.eval.use_async_envs)
-        with torch.no_grad(), amp:
+        with torch.no_grad(), torch.autocast(device_type) if cfg.policy.use_amp else nullcontext():
             info = eval_policy_all(  # closes the envs
                 envs, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor, cfg.eval.n_episodes,
                 max_episodes_rendered=cfg.videos_per_cell, videos_dir=Path(cfg.output_dir) / "videos" / name,
                 start_seed=cfg.seed)
         seconds = time.perf_counter() - start
+        cell = []
         for task in info["per_task"]:
             successes = [bool(s) for s in task["metrics"]["successes"]]
-            results.append({"dimension": dimension, "level": level, "task": task["task_group"],
-                            "pc_success": 100.0 * float(np.mean(successes)), "n_episodes": len(successes),
-                            "successes": successes, "cell_s": seconds,
-                            "video_paths": [str(p) for p in task["metrics"].get("video_paths", [])]})
-        bar.set_postfix_str(f"{name}: {statistics.mean(r['pc_success'] for r in results[-len(info['per_task']):]):.0f}%")
+            cell.append({"dimension": dimension, "level": level, "task": task["task_group"],
+                         "pc_success": 100.0 * float(np.mean(successes)), "n_episodes": len(successes),
+                         "successes": successes, "cell_s": seconds,
+                         "video_paths": [str(p) for p in task["metrics"].get("video_paths", [])]})
+        results += cell
+        bar.set_postfix_str(f"{name}: {statistics.mean(r['pc_success'] for r in cell):.0f}%")
     return results
 
 
@@ -166,8 +168,8 @@ def bar_chart(results: list[dict], tasks: list[str], levels: list[int], path: Pa
                           color=plt.cm.viridis(0.2 + 0.6 * i / max(1, len(levels) - 1)))
             ax.bar_label(bars, fmt="%.0f", fontsize=6)
         ax.set_xticks(range(len(PERTURBATIONS) + 1), ["ID", *COLUMNS.values()])
-        ax.set_ylim(0, 100)
-        ax.set_title(f"{task} ({results[0]['n_episodes']} episodes per bar)")
+        ax.set_ylim(0, 108)
+        ax.set_title(f"{task} (episodes per bar: {results[0]['n_episodes']})")
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel("success (%)")
     axes[0][-1].legend(fontsize=7, loc="upper right")

@@ -32,10 +32,10 @@ from .config import CAMERA_NAMES, PERTURBATIONS, check_perturbation
 # Per-level upper bounds of each band; level L draws magnitudes in (bound[L-2], bound[L-1]], level 1 in
 # (bound[0]/2, bound[0]].
 CAMERA_BANDS = {"azimuth": (10.0, 20.0, 30.0), "elevation": (5.0, 10.0, 15.0), "distance": (0.1, 0.2, 0.3)}
-ROBOT_BAND = (0.03, 0.06, 0.09)  # metres of horizontal gripper displacement; it is also lifted by up to half that
+ROBOT_BAND = (0.03, 0.06, 0.09)  # metres of horizontal gripper displacement; it is also lifted 25-50 % of the bound
 LIGHT_BANDS = {"intensity": (0.25, 0.45, 0.65), "tilt": (20.0, 40.0, 60.0), "tint": (0.2, 0.4, 0.6)}
 BACKGROUND_COLOUR = (0.4, 0.7, 1.0)  # share of a random colour mixed into the table and floor colours
-NOISE = {"gaussian": (8.0, 16.0, 32.0), "blur": (0.7, 1.4, 2.4), "jpeg": (30, 12, 5)}  # std, px at 128 px, quality
+NOISE = {"gaussian": (8.0, 16.0, 32.0), "blur": (0.7, 1.4, 2.4), "jpeg": (50, 20, 8)}  # std, px at 128 px, quality
 TRAINING_RANGE = 0.15  # Fetch's obj_range and target_range: ± metres around the gripper's start
 LAYOUT_MARGIN = 0.04  # level L spawns at a Chebyshev distance in (0.15 + 0.04 (L-1), 0.15 + 0.04 L]
 TABLE_XY = ((1.08, 1.52), (0.43, 1.07))  # table top minus a 3 cm margin (the table is 1.3±0.25, 0.75±0.35)
@@ -70,7 +70,8 @@ PARAPHRASES = {  # task: (level 1, level 2, level 3); none equals an instruction
          "first grasp the black block, then move it over to the red sphere and let go there"),
     ),
 }
-_PATTERNS = (mujoco.mjtBuiltin.mjBUILTIN_CHECKER, mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, mujoco.mjtBuiltin.mjBUILTIN_FLAT)
+_PATTERNS = (mujoco.mjtBuiltin.mjBUILTIN_CHECKER, mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+             mujoco.mjtBuiltin.mjBUILTIN_FLAT)  # the flat one with random dots
 _RGB = int(mujoco.mjtTextureRole.mjTEXROLE_RGB)
 
 
@@ -156,7 +157,6 @@ def _edited(sim_class, edit):
             self.initial_qpos = np.copy(self.data.qpos)
             self.initial_qvel = np.copy(self.data.qvel)
 
-    Edited.__name__ = f"{sim_class.__name__}With{edit.__name__.title().replace('_', '')}"
     return Edited
 
 
@@ -227,11 +227,10 @@ def _repaint(model, defaults: dict, rng, level: int) -> None:
 
 
 def _displace_gripper(sim, rng, level: int) -> None:
-    """Drive the mocap target to a displaced start (up first, so the fingers clear the block), then let the
-    arm settle as Fetch's own setup does; the block goes back to where the reset put it."""
+    """Drive the mocap target to a displaced start, up first so that the fingers clear the block, letting the arm
+    settle after each move as Fetch's own setup does."""
     radius, heading = _band(rng, ROBOT_BAND, level, signed=False), rng.uniform(0, 2 * np.pi)
     lift = rng.uniform(0.25, 0.5) * ROBOT_BAND[level - 1]
-    block = sim._utils.get_joint_qpos(sim.model, sim.data, "object0:joint").copy() if sim.has_object else None
     sim._utils.reset_mocap2body_xpos(sim.model, sim.data)  # the reset leaves the mocap at its XML position
     start = sim.data.mocap_pos[0].copy()
     for target in (start + [0, 0, lift], start + [radius * np.cos(heading), radius * np.sin(heading), lift]):
@@ -239,8 +238,6 @@ def _displace_gripper(sim, rng, level: int) -> None:
         for _ in range(10):
             mujoco.mj_step(sim.model, sim.data, nstep=sim.n_substeps)
     sim.data.qvel[:] = 0.0
-    if block is not None:
-        sim._utils.set_joint_qpos(sim.model, sim.data, "object0:joint", block)
     mujoco.mj_forward(sim.model, sim.data)
 
 
