@@ -129,6 +129,19 @@ def test_env_config_rejects_bad_perturbations():
         JepaWamFetchEnvConfig(perturbation_level=2)
 
 
+def test_robustness_config_names_the_bad_flag():
+    from lerobot_policy_jepawam.robustness import RobustnessConfig
+
+    with pytest.raises(ValueError, match="--dimensions"):
+        RobustnessConfig(dimensions="camera,fog")
+    with pytest.raises(ValueError, match="--levels"):
+        RobustnessConfig(levels="1,5")
+    with pytest.raises(ValueError, match="set by the sweep"):
+        RobustnessConfig(env=JepaWamFetchEnvConfig(perturbation="light"))
+    with pytest.raises(ValueError, match="--policy.path"):
+        RobustnessConfig()
+
+
 @pytest.fixture
 def fetch_checkpoint(backbones, tmp_path) -> Path:
     """An untrained tiny JEPA-WAM saved for the Fetch env's features, as lerobot-train saves one."""
@@ -158,7 +171,8 @@ def test_jepawam_robustness_writes_table_chart_and_grid(fetch_checkpoint, tmp_pa
 
     out = tmp_path / "robustness"
     monkeypatch.setattr(sys, "argv", [
-        "jepawam-robustness", f"--policy.path={fetch_checkpoint}", "--policy.device=cpu", "--env.task=reach,push",
+        "jepawam-robustness", f"--policy.path={fetch_checkpoint}", "--policy.device=cpu", "--env.type=jepawam_fetch",
+        "--env.task=reach,push",
         "--env.image_size=32", "--env.episode_length=3", "--eval.n_episodes=1", "--eval.batch_size=1",
         "--dimensions=camera,language", "--levels=1,3", f"--output_dir={out}"])
     robustness.main()
@@ -173,3 +187,6 @@ def test_jepawam_robustness_writes_table_chart_and_grid(fetch_checkpoint, tmp_pa
     for png in ("robustness.png", "perturbations.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert list((out / "videos" / "camera_3").rglob("*.mp4"))
+    monkeypatch.setattr(sys, "argv", ["jepawam-robustness", "--env.type=pusht", f"--policy.path={fetch_checkpoint}"])
+    with pytest.raises(SystemExit, match="only on --env.type=jepawam_fetch"):
+        robustness.main()

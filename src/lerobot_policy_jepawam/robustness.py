@@ -44,13 +44,13 @@ class RobustnessConfig(EvalPipelineConfig):
         super().__post_init__()
         if self.env.perturbation is not None:
             raise ValueError("`--env.perturbation` is set by the sweep for each cell; choose them with --dimensions")
-        if self.policy is None:
-            raise ValueError("pass `--policy.path=CHECKPOINT` (a local pretrained_model directory or a hub id)")
         unknown = sorted(set(self.dimension_list) - set(PERTURBATIONS))
         if unknown or not self.dimension_list:
             raise ValueError(f"`--dimensions` {self.dimensions!r}: choose a comma list from {PERTURBATIONS}")
         if not self.level_list or not set(self.level_list) <= set(PERTURBATION_LEVELS):
             raise ValueError(f"`--levels` {self.levels!r}: choose a comma list from {PERTURBATION_LEVELS}")
+        if self.policy is None:
+            raise ValueError("pass `--policy.path=CHECKPOINT` (a local pretrained_model directory or a hub id)")
 
     @property
     def dimension_list(self) -> list[str]:
@@ -242,9 +242,16 @@ def robustness(cfg: RobustnessConfig) -> None:
 
 
 def main() -> None:
+    import sys
+
     from lerobot.utils.import_utils import register_third_party_plugins
     from lerobot.utils.utils import init_logging
 
+    # The env is fixed, yet a lerobot-eval habit `--env.type=jepawam_fetch` should not fail the parse.
+    types = {arg.partition("=")[2] for arg in sys.argv[1:] if arg.startswith("--env.type=")}
+    if types - {"jepawam_fetch"}:
+        sys.exit(f"jepawam-robustness: the perturbations exist only on --env.type=jepawam_fetch, not {types}")
+    sys.argv = [arg for arg in sys.argv if not arg.startswith("--env.type=")]
     init_logging()
     register_third_party_plugins()
     robustness()
