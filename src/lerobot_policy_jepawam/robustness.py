@@ -211,7 +211,7 @@ def frame_grid(env_cfg: JepaWamFetchEnvConfig, task: str, dimensions: list[str],
     plt.close(fig)
 
 
-def write_reports(cfg: RobustnessConfig, results: list[dict]) -> str:
+def write_reports(cfg: RobustnessConfig, results: list[dict]) -> dict:
     out = Path(cfg.output_dir)
     tasks = list(dict.fromkeys(r["task"] for r in results))
     rows = table_rows(results, tasks, cfg.level_list)
@@ -228,17 +228,16 @@ def write_reports(cfg: RobustnessConfig, results: list[dict]) -> str:
     bar_chart(results, tasks, cfg.level_list, out / "robustness.png")
     frame_grid(cfg.env, split_tasks(cfg.env.task)[0], cfg.dimension_list, cfg.level_list, cfg.seed,
                out / "perturbations.png")
-    return table
+    return summary
 
 
 @parser.wrap()
 def robustness(cfg: RobustnessConfig) -> None:
     Path(cfg.output_dir).mkdir(parents=True, exist_ok=True)
-    results = sweep(cfg)
-    print(write_reports(cfg, results))
-    seconds = statistics.median(r["cell_s"] for r in results)
-    print(f"{len(cfg.cells)} cells, median {seconds:.1f} s per cell; robustness.json, robustness.md, "
-          f"robustness.png and perturbations.png in {cfg.output_dir}")
+    summary = write_reports(cfg, sweep(cfg))
+    print((Path(cfg.output_dir) / "robustness.md").read_text())
+    print(f"{len(cfg.cells)} cells, median {summary['seconds_per_cell']['median']:.1f} s per cell; robustness.json, "
+          f"robustness.md, robustness.png and perturbations.png in {cfg.output_dir}")
 
 
 def main() -> None:
