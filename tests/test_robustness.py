@@ -36,7 +36,7 @@ def test_off_by_default_leaves_observations_bit_identical_to_before_perturbation
     cfg = JepaWamFetchEnvConfig()
     assert cfg.perturbation is None and cfg.gym_kwargs["perturbation"] is None
     env = FetchLanguageEnv(**cfg.gym_kwargs)
-    assert env.perturbation is None and env.sim.model.nbody == type(env.sim)().model.nbody  # the stock scene
+    assert env.perturbation is None and type(env.sim) is TASKS[cfg.task][0]  # gymnasium-robotics' own scene
 
 
 @pytest.mark.parametrize("dimension", VISUAL)
@@ -55,14 +55,13 @@ def test_each_visual_perturbation_changes_the_frames_and_grows_with_its_level(di
 def test_camera_moves_the_rendered_camera_pose():
     def pose(env):
         env.render()
-        cam = env._renderers[env.current].scene.camera[0]
-        return np.concatenate([cam.pos, cam.forward])
+        return env._renderers[env.current].scene.camera[0].pos.copy()  # where the frame was rendered from
 
     env, _, _ = _reset()
     plain = pose(env)
     env, _, _ = _reset(perturbation="camera", perturbation_level=2)
     assert env.camera_poses != env.default_camera_poses
-    assert np.linalg.norm(pose(env)[:3] - plain[:3]) > 0.05  # metres
+    assert np.linalg.norm(pose(env) - plain) > 0.05  # metres
 
 
 def test_robot_starts_the_gripper_displaced_without_touching_the_block():
