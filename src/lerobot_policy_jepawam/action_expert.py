@@ -10,6 +10,7 @@ is the state dropout of the authors' head and x-prediction (the paper's RoboTwin
 """
 
 from collections import OrderedDict
+from collections.abc import Callable
 from contextlib import contextmanager
 
 import torch
@@ -91,8 +92,11 @@ class FlowMatchingActionExpert(nn.Module):
         # x-prediction: the flow's velocity toward the predicted clean chunk, (x̂ - a_t) / (1 - t).
         return (out - noisy) / (1 - t)[:, None, None]
 
-    def sample(self, context: Tensor, state: Tensor, noise: Tensor | None = None) -> Tensor:
-        """Euler integration from noise (t = 0) to actions (t = 1) in `num_inference_steps` steps."""
+    def sample(self, context: Tensor, state: Tensor, noise: Tensor | None = None,
+               guidance: Callable[[Callable[[Tensor], Tensor], Tensor, float], Tensor] | None = None) -> Tensor:
+        """Euler integration from noise (t = 0) to actions (t = 1) in `num_inference_steps` steps. `guidance`
+        (real-time chunking, `realtime_chunking.PrefixGuidance`) maps each step's velocity field, x and t to the
+        velocity to step along."""
         b = context.shape[0]
         x = noise if noise is not None else torch.randn(b, self.horizon, self.action_dim, device=context.device)
         x = x.to(context.dtype)
@@ -100,7 +104,10 @@ class FlowMatchingActionExpert(nn.Module):
         with self._fixed_condition(context):
             for k in range(self.num_inference_steps):
                 t = torch.full((b,), k * dt, device=context.device, dtype=x.dtype)
-                x = x + dt * self.velocity(x, t, state, context)
+                if guidance is None:
+                    x = x + dt * self.velocity(x, t, state, context)
+                else:
+                    x = x + dt * guidance(lambda x_t, t=t: self.velocity(x_t, t, state, context), x, k * dt)
         return x
 
     @contextmanager

@@ -11,6 +11,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .vjepa import OFFICIAL_CHECKPOINTS, VJEPA_PRESETS
@@ -125,6 +126,9 @@ class JepaWamConfig(PreTrainedConfig):
     # A `jepawam-cache` directory of Z_t and targets for the training dataset; unset encodes on the fly.
     # Training only: deployment always encodes the live camera frames.
     feature_cache: str | None = None
+
+    # Real-time chunking as pi05's `rtc_config` (`realtime_chunking.py`); lerobot-rollout sets it from --inference.rtc.*
+    rtc_config: RTCConfig | None = None
 
     # Training (paper appendix A.3). `dtype` sets lerobot-train's mixed precision; training and deployment run
     # under autocast to it on CUDA and on CPUs with native bf16/fp16 matmuls (AMX, AVX-512 BF16), where in bf16

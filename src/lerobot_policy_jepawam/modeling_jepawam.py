@@ -17,6 +17,7 @@ import sys
 from collections import deque
 from contextlib import contextmanager, nullcontext, suppress
 from pathlib import Path
+from typing import Unpack
 
 import torch
 from lerobot.configs.policies import PreTrainedConfig
@@ -31,6 +32,7 @@ from .action_expert import FlowMatchingActionExpert
 from .configuration_jepawam import JepaWamConfig
 from .feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
+from .realtime_chunking import RealTimeChunking, RTCArguments
 from .representation import encode_current, joint_target, warn_if_offset_exceeds_episodes
 from .transition_head import TransitionHead, patch_cosine_distance
 from .vjepa import build_encoder, load_pretrained
@@ -93,9 +95,10 @@ class JepaWamModel(nn.Module):
         return losses
 
     @torch.no_grad()
-    def sample_actions(self, images: Tensor, state: Tensor, tasks: list[str], noise: Tensor | None) -> Tensor:
+    def sample_actions(self, images: Tensor, state: Tensor, tasks: list[str], noise: Tensor | None,
+                       guidance=None) -> Tensor:
         _, c_t = self.condition(encode_current(self.encoder, images), tasks)
-        return self.action_expert.sample(c_t, state, noise)
+        return self.action_expert.sample(c_t, state, noise, guidance)
 
 
 def camera_frames(config: JepaWamConfig, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
@@ -177,7 +180,7 @@ def _return_freed_memory() -> None:
             ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
-class JepaWamPolicy(PreTrainedPolicy):
+class JepaWamPolicy(RealTimeChunking, PreTrainedPolicy):
     config_class = JepaWamConfig
     name = "jepa_wam"
     # Blocks to wrap one by one under FSDP (read by LeRobot > 0.6.1; harmless before).
@@ -204,6 +207,7 @@ class JepaWamPolicy(PreTrainedPolicy):
             for module in (self.model.encoder, self.model.predictor.llm, self.model.action_expert.model):
                 module.compile()  # in place: the state dict keeps its keys
         self._feature_cache: FeatureCache | None = None  # opened on the first training batch that needs it
+        self.init_rtc_processor()
         self.reset()
 
     def get_optim_params(self) -> list[nn.Parameter]:
@@ -290,11 +294,14 @@ class JepaWamPolicy(PreTrainedPolicy):
     # --- deployment -----------------------------------------------------------------------------
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
-        """(B, chunk_size, action_dim) from the current frames only: no target, no transition head."""
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
+                             **rtc: Unpack[RTCArguments]) -> Tensor:
+        """(B, chunk_size, action_dim) from the current frames only: no target, no transition head. Under RTC, the
+        previous chunk's leftover and the inference delay make it continue that chunk (`realtime_chunking`)."""
         images, _ = camera_frames(self.config, batch)
         with self._autocast():
-            actions = self.model.sample_actions(images, self._state(batch), self._tasks(batch, len(images)), noise)
+            actions = self.model.sample_actions(images, self._state(batch), self._tasks(batch, len(images)), noise,
+                                                self.rtc_guidance(**rtc))
         return actions.float()
 
     @torch.no_grad()
