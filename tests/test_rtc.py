@@ -50,7 +50,6 @@ def _plain_euler(policy: JepaWamPolicy, obs: dict, noise: Tensor) -> Tensor:
     return x
 
 
-
 @pytest.mark.parametrize("prediction", PREDICTIONS)
 def test_without_guidance_the_chunk_is_the_plain_euler_chunk_bit_for_bit(make_config, prediction):
     policy = _policy(make_config, prediction)
@@ -94,10 +93,14 @@ def test_guided_chunk_follows_the_leftover_over_the_delay(make_config, predictio
     assert not torch.equal(guided[HORIZON:], free[HORIZON:])  # and still one chunk: the whole of it moves
 
 
-def test_a_horizon_longer_than_the_chunk_is_refused_naming_the_flags(make_config):
+def test_rtc_interface_and_its_refusals(make_config):
     policy = _policy(make_config, "velocity")
+    assert supports_rtc_inference(policy)  # what lerobot-rollout checks before `--inference.type=rtc`
     with pytest.raises(ValueError, match=r"--inference\.rtc\.execution_horizon.*at most 8"):
         _set_rtc(policy, RTCConfig(execution_horizon=10))  # LeRobot's default, for pi05's 50-step chunks
+    _set_rtc(policy, RTCConfig(execution_horizon=HORIZON))
+    with pytest.raises(ValueError, match="inference_delay"):
+        policy.predict_action_chunk(observation(make_batch(with_future=False)), prev_chunk_left_over=torch.zeros(6, 4))
 
 
 def test_pi05_jepa_keeps_pi05s_rtc():
