@@ -133,6 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--delay", type=int, default=2, help="inference latency, in control ticks")
     parser.add_argument("--horizon", type=int, default=6, help="RTC execution_horizon")
+    parser.add_argument("--schedules", nargs="+", choices=SCHEDULES, default=list(SCHEDULES))
     parser.add_argument("--action_prediction", default="velocity", help="of the untrained policy: velocity or x")
     args = parser.parse_args(argv)
     logging.getLogger("lerobot.policies.rtc.action_queue").setLevel(logging.ERROR)  # the first chunk's delay
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> None:
               f"horizon {args.horizon}, seeds {args.seeds}")
         print(f"{'schedule':<8} {'|Δ²a| at chunk switches':>24} {'|Δ²a| elsewhere':>20} {'|a - planned a|':>24} "
               f"{'success':>8}")
-        for schedule in SCHEDULES:
+        for schedule in args.schedules:
             runs = [episode(policy, pre, post, schedule, args.task, seed, args.delay, args.horizon)
                     for seed in args.seeds]
             boundary, inner = zip(*(jerk(actions, switches) for actions, switches, *_ in runs))
