@@ -13,9 +13,9 @@ from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
+from lerobot_policy_jepawam.camera_frames import camera_frames
 from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.feature_cache import FeatureCache, _frame_batches, _plan, build, describe
-from lerobot_policy_jepawam.modeling_jepawam import camera_frames
 from lerobot_policy_jepawam.representation import encode_current, joint_target
 
 REPO = "local/jepawam_toy"

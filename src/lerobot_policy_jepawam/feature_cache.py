@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .camera_frames import camera_frames
 from .representation import encode_current, joint_target
 from .vjepa import PREPROCESSING, VJEPAEncoder
 
@@ -237,8 +238,6 @@ def _plan(policy_cfg) -> _Plan:
         load_pretrained(encoder, policy_cfg.vjepa_teacher_checkpoint, policy_cfg.vjepa_allow_pickle)
         return _Plan(encoder, cameras, ("target",), lambda batch: (
             torch.stack([batch[c] for c in cameras], 1), torch.stack([batch[future_key(c)] for c in cameras], 1)))
-
-    from .modeling_jepawam import camera_frames
 
     contents = CONTENTS if policy_cfg.transition_loss_weight > 0 else ("current",)
     return _Plan(_jepa_wam_encoder(policy_cfg), list(policy_cfg.camera_keys), contents,

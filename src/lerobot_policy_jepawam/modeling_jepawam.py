@@ -28,6 +28,7 @@ from safetensors.torch import load_model
 from torch import Tensor, nn
 
 from .action_expert import FlowMatchingActionExpert
+from .camera_frames import camera_frames
 from .configuration_jepawam import JepaWamConfig
 from .feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
@@ -96,28 +97,6 @@ class JepaWamModel(nn.Module):
     def sample_actions(self, images: Tensor, state: Tensor, tasks: list[str], noise: Tensor | None) -> Tensor:
         _, c_t = self.condition(encode_current(self.encoder, images), tasks)
         return self.action_expert.sample(c_t, state, noise)
-
-
-def camera_frames(config: JepaWamConfig, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
-    """Stack `camera_keys` in order -> current (B, V, 3, H, W) and, with a time axis, future frames."""
-    current, future = [], []
-    for key in config.camera_keys:
-        if key not in batch:
-            cams = sorted(k for k in batch if k.startswith("observation.image"))
-            raise KeyError(f"camera `{key}` is missing from the batch (cameras present: {cams}); the policy "
-                           "was configured with `camera_keys` in this order — rename the input with "
-                           "`--rename_map` or retrain with other `camera_keys`.")
-        img = batch[key]
-        expected = tuple(config.input_features[key].shape)
-        if not torch.is_floating_point(img) or img.shape[-3:] != expected:
-            raise ValueError(f"`{key}` must be float images in [0, 1] shaped (..., {', '.join(map(str, expected))}) "
-                             f"(channels first), got {img.dtype} {tuple(img.shape)}")
-        if img.ndim == 5:
-            current.append(img[:, 0])
-            future.append(img[:, -1])
-        else:
-            current.append(img)
-    return torch.stack(current, 1), (torch.stack(future, 1) if future else None)
 
 
 def cpu_has_native(dtype: torch.dtype) -> bool:
