@@ -29,6 +29,7 @@ from torch import Tensor, nn
 
 from .action_expert import FlowMatchingActionExpert
 from .camera_frames import camera_frames
+from .checkpoint_files import check_qwen_files, read_safetensors, save_atomically
 from .configuration_jepawam import JepaWamConfig
 from .feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
@@ -289,8 +290,12 @@ class JepaWamPolicy(PreTrainedPolicy):
         if self.config.deploy_only:  # Qwen's base weights now include LoRA, which a reload would add again
             raise ValueError("a `deploy_only` policy cannot be saved: its LoRA is merged into Qwen's weights. Save or "
                              "push the checkpoint it was loaded from.")
-        super()._save_pretrained(save_directory, state_dict=state_dict)
-        save_qwen_files(self.model.predictor, Path(save_directory) / QWEN_SUBDIR)
+
+        def write(staging: Path) -> None:
+            super(JepaWamPolicy, self)._save_pretrained(staging, state_dict=state_dict)
+            save_qwen_files(self.model.predictor, staging / QWEN_SUBDIR)
+
+        save_atomically(save_directory, write)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: str | Path, *, config: PreTrainedConfig | None = None,
@@ -307,9 +312,7 @@ class JepaWamPolicy(PreTrainedPolicy):
 
             qwen_dir = Path(snapshot_download(str(pretrained_name_or_path), allow_patterns=[f"{QWEN_SUBDIR}/*"],
                                               **hub)) / QWEN_SUBDIR
-        if not (qwen_dir / "config.json").is_file():
-            raise FileNotFoundError(f"{pretrained_name_or_path} has no `{QWEN_SUBDIR}/config.json`: not a "
-                                    "JEPA-WAM checkpoint saved by this package")
+        check_qwen_files(pretrained_name_or_path, qwen_dir)
         return super().from_pretrained(pretrained_name_or_path, config=config, from_checkpoint_dir=str(qwen_dir),
                                        **hub, **kwargs)
 
@@ -317,8 +320,8 @@ class JepaWamPolicy(PreTrainedPolicy):
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         # A key mismatch would leave part of the policy randomly initialised: refuse it loudly.
         try:
-            missing, unexpected = load_model(model, model_file, strict=False,
-                                             device=resolve_safetensors_device(map_location))
+            missing, unexpected = read_safetensors(model_file, lambda f: load_model(
+                model, f, strict=False, device=resolve_safetensors_device(map_location)))
         except RuntimeError as err:
             if "size mismatch" not in str(err):
                 raise

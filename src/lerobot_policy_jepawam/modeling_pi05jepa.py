@@ -27,6 +27,7 @@ from lerobot.utils.import_utils import require_package
 from safetensors.torch import load_file
 from torch import Tensor, nn
 
+from .checkpoint_files import read_safetensors
 from .configuration_pi05jepa import PI05JepaConfig
 from .feature_cache import FeatureCache, frame_index, open_checked
 from .processor_pi05jepa import future_key
@@ -271,7 +272,8 @@ class PI05JepaPolicy(PI05Policy):
 
     @classmethod
     def _load_as_safetensor(cls, model: "PI05JepaPolicy", model_file: str, map_location: str, strict: bool):
-        model.load_checkpoint_state(load_file(model_file), source=model_file)
+        state_dict = read_safetensors(model_file, load_file)
+        model.load_checkpoint_state(state_dict, source=model_file)
         return model
 
     def load_checkpoint_state(self, state_dict: dict[str, Tensor], source: str = "state dict") -> None:
