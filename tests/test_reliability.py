@@ -7,13 +7,15 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 from conftest import write_dataset
 from test_cli import BIN, SUPPORT, _policy_flags, _run
-from test_feature_cache import REPO
+from test_feature_cache import REPO, _build, _config, _setup
 
 from lerobot_policy_jepawam import modeling_jepawam
+from lerobot_policy_jepawam.feature_cache import FeatureCache
 from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy
 from lerobot_policy_jepawam.modeling_pi05jepa import PI05JepaPolicy
 
@@ -117,3 +119,61 @@ def test_a_checkpoint_without_its_qwen_files_says_what_is_missing(make_config, t
     missing = "qwen/config.json, qwen/tokenizer_config.json" if removed == "qwen" else removed
     with pytest.raises(FileNotFoundError, match=f"lacks {missing}: .* Copy or upload the whole directory"):
         JepaWamPolicy.from_pretrained(tmp_path / "ckpt")
+
+
+# --- feature cache ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def cache(backbones, tmp_path):
+    data = write_dataset(tmp_path / "data", episodes=2, length=10)
+    policy, pre, meta = _setup(_config(backbones), data)
+    _build(tmp_path / "cache", policy, pre, meta, data)
+    return tmp_path / "cache", policy
+
+
+def _open(cache_dir, policy) -> FeatureCache:
+    from lerobot_policy_jepawam.feature_cache import describe
+
+    cache = FeatureCache(cache_dir)
+    cache.check(describe(policy.model.encoder, policy.config.camera_keys, policy.config.future_offset,
+                         ("current", "target"), policy._dataset_meta))
+    return cache
+
+
+def test_every_shard_is_recorded_and_an_intact_cache_opens(cache):
+    cache_dir, policy = cache
+    meta = json.loads((cache_dir / "meta.json").read_text())
+    assert meta["format"] == 3 and sorted(meta["shards"]) == [f"{c}/{i:05d}.npy" for c in ("current", "target")
+                                                              for i in range(3)]
+    assert all(meta["shards"][n]["bytes"] == (cache_dir / n).stat().st_size for n in meta["shards"])
+    assert _open(cache_dir, policy).lookup("target", torch.arange(20), "cpu").shape[0] == 20
+
+
+def test_a_truncated_shard_is_refused_on_open_naming_it(cache):
+    cache_dir, policy = cache
+    shard = cache_dir / "target" / "00001.npy"
+    data = shard.read_bytes()
+    shard.write_bytes(data[:-64])
+    with pytest.raises(ValueError, match=f"shard {shard} has {len(data) - 64} bytes, {len(data)} were written"):
+        _open(cache_dir, policy)
+
+
+def test_an_altered_shard_is_refused_before_any_of_it_is_used(cache):
+    cache_dir, policy = cache
+    shard = cache_dir / "current" / "00002.npy"
+    array = np.load(shard)
+    array[0, 0, 0, 0] += 1
+    np.save(shard, array)  # same size, other bytes
+    cache = _open(cache_dir, policy)
+    cache.lookup("current", torch.tensor([0, 8]), "cpu")  # other shards are fine
+    with pytest.raises(ValueError, match=f"shard {shard} is not the file that was written"):
+        cache.lookup("current", torch.tensor([16]), "cpu")
+
+
+def test_a_cache_of_the_previous_format_is_refused_naming_the_format(cache):
+    cache_dir, policy = cache
+    meta = json.loads((cache_dir / "meta.json").read_text())
+    (cache_dir / "meta.json").write_text(json.dumps({**meta, "format": 2}))
+    with pytest.raises(ValueError, match="format: cache has 2, needed 3"):
+        _open(cache_dir, policy)

@@ -5,12 +5,14 @@ Nothing in the encoder trains, yet on the fly it costs V image passes (Z_t) and 
 reads them back by the dataset's global frame `index` when `--policy.feature_cache=DIR` is set:
 
     DIR/meta.json                 what the features are of (encoder weights hash, resolution, preprocessing,
-                                  δ, camera order, dataset) — a mismatch is refused, never used
+                                  δ, camera order, dataset) — a mismatch is refused, never used — and each
+                                  written shard's size and sha256
     DIR/current/00000.npy ...     Z_t per frame, (frames, V, N, D), fp16 or bf16, memory-mapped
     DIR/target/00000.npy ...      Y_{t,t+δ} per frame, same layout
 
-Shards are written to a temporary name and renamed when complete, so an interrupted run resumes by
-skipping the shards that exist. Frames come through the policy's own preprocessor and LeRobot's
+Shards are written to a temporary name, renamed when complete and then recorded in meta.json, so an
+interrupted run resumes by skipping the recorded shards. A reader checks every shard's size when it opens the
+cache and a shard's sha256 when it first maps it, so a truncated or altered shard is refused by name. Frames come through the policy's own preprocessor and LeRobot's
 delta-timestamp clamp, so the cached pixels are the ones training would have encoded. Image augmentation
 (`--dataset.image_transforms.enable=true`) is not reflected in cached features.
 """
@@ -34,7 +36,7 @@ from .vjepa import PREPROCESSING, VJEPAEncoder
 
 logger = logging.getLogger(__name__)
 
-FORMAT_VERSION = 2  # 2: the weights hash rounds to bf16
+FORMAT_VERSION = 3  # 2: the weights hash rounds to bf16; 3: shard sizes and checksums
 CONTENTS = ("current", "target")
 DTYPES = {"float16": (torch.float16, np.float16), "bfloat16": (torch.bfloat16, np.int16)}  # numpy has no bf16: bits
 
@@ -98,6 +100,7 @@ class FeatureCache:
         self.shard_size = self.meta["shard_size"]
         total = self.meta["dataset"]["total_frames"]
         self.num_shards = -(-total // self.shard_size)
+        self.records: dict[str, dict] = self.meta.get("shards", {})
         self._shards: dict[tuple[str, int], np.ndarray] = {}
 
     def check(self, expected: dict) -> None:
@@ -106,17 +109,28 @@ class FeatureCache:
         if diffs:
             raise ValueError(f"feature cache {self.directory} does not match this run ({diffs}). Rebuild it with "
                              "`jepawam-cache` for this policy and dataset, or unset `--policy.feature_cache`.")
-        absent = [i for i in range(self.num_shards) for c in self.meta["contents"] if not self._path(c, i).is_file()]
+        names = [_shard_name(c, i) for i in range(self.num_shards) for c in self.meta["contents"]]
+        absent = [name for name in names if name not in self.records or not (self.directory / name).is_file()]
         if absent:
-            raise ValueError(f"feature cache {self.directory} is incomplete ({len(absent)} shard files missing): "
-                             "run the same `jepawam-cache` command again to finish it")
+            raise ValueError(f"feature cache {self.directory} is incomplete ({len(absent)} shards missing, e.g. "
+                             f"{absent[0]}): run the same `jepawam-cache` command again to finish it")
+        for name in names:
+            size = (self.directory / name).stat().st_size
+            if size != self.records[name]["bytes"]:
+                raise ValueError(f"feature cache shard {self.directory / name} has {size} bytes, "
+                                 f"{self.records[name]['bytes']} were written: delete it and run the same "
+                                 "`jepawam-cache` command again")
 
     def _path(self, content: str, shard: int) -> Path:
-        return _shard_path(self.directory, content, shard)
+        return self.directory / _shard_name(content, shard)
 
     def _shard(self, content: str, shard: int) -> np.ndarray:
         if (content, shard) not in self._shards:
-            self._shards[content, shard] = np.load(self._path(content, shard), mmap_mode="r")
+            path, record = self._path(content, shard), self.records[_shard_name(content, shard)]
+            if _sha256(path) != record["sha256"]:  # once per shard and run: one sequential read of it
+                raise ValueError(f"feature cache shard {path} is not the file that was written (sha256 differs): "
+                                 "delete it and run the same `jepawam-cache` command again")
+            self._shards[content, shard] = np.load(path, mmap_mode="r")
         return self._shards[content, shard]
 
     def lookup(self, content: str, index: Tensor, device: torch.device) -> Tensor:
@@ -134,8 +148,13 @@ def _differences(have: dict, want: dict) -> str:
     return "; ".join(diffs)
 
 
-def _shard_path(directory: Path, content: str, shard: int) -> Path:
-    return directory / content / f"{shard:05d}.npy"
+def _shard_name(content: str, shard: int) -> str:
+    return f"{content}/{shard:05d}.npy"
+
+
+def _sha256(path: Path) -> str:
+    with path.open("rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _shard_ranges(total: int, shard_size: int) -> list[tuple[int, int]]:
@@ -146,6 +165,12 @@ def _save_atomic(path: Path, array: np.ndarray) -> None:
     tmp = path.with_suffix(".tmp.npy")
     np.save(tmp, array)
     os.replace(tmp, path)
+
+
+def _write_meta(meta_file: Path, meta: dict) -> None:
+    tmp = meta_file.with_suffix(".tmp")
+    tmp.write_text(json.dumps(meta, indent=2))
+    os.replace(tmp, meta_file)
 
 
 @torch.no_grad()
@@ -160,15 +185,19 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
     directory = Path(directory)
     meta = {**description, "shard_size": shard_size, "dtype": dtype}
     meta_file = directory / "meta.json"
+    records = {}
     if meta_file.is_file():
-        diffs = _differences(json.loads(meta_file.read_text()), meta)
+        existing = json.loads(meta_file.read_text())
+        diffs = _differences(existing, meta)
         if diffs:
             raise ValueError(f"{directory} holds a cache made with other settings ({diffs}): pass another "
                              "--cache_dir or delete it")
+        records = existing.get("shards", {})
     directory.mkdir(parents=True, exist_ok=True)
     for content in description["contents"]:
         (directory / content).mkdir(exist_ok=True)
-    meta_file.write_text(json.dumps(meta, indent=2))
+    meta["shards"] = records
+    _write_meta(meta_file, meta)
 
     total = description["dataset"]["total_frames"]
     tokens = len(description["camera_keys"]) * encoder.spec.num_patches * encoder.embed_dim
@@ -186,7 +215,7 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
     held = any(p.dtype == torch.bfloat16 for p in encoder.parameters())
     autocast = torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=held)
     todo = [(i, r) for i, r in enumerate(_shard_ranges(total, shard_size))
-            if not all(_shard_path(directory, c, i).is_file() for c in description["contents"])]
+            if not all(_shard_name(c, i) in records for c in description["contents"])]
     done = total - sum(hi - lo for _, (lo, hi) in todo)
     views, patches = len(description["camera_keys"]), encoder.spec.num_patches
     with tqdm(total=total, initial=done, unit="frame", disable=not show_progress, desc="V-JEPA features") as bar:
@@ -207,7 +236,10 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
                     out[content][rows] = value.view(torch.int16).numpy() if dtype == "bfloat16" else value.numpy()
                 bar.update(len(rows))
             for content, array in out.items():
-                _save_atomic(_shard_path(directory, content, shard), array)
+                name = _shard_name(content, shard)
+                _save_atomic(directory / name, array)
+                records[name] = {"bytes": (directory / name).stat().st_size, "sha256": _sha256(directory / name)}
+            _write_meta(meta_file, meta)
     return directory
 
 
