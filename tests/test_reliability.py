@@ -10,7 +10,9 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import write_dataset
+from conftest import make_batch, observation, write_dataset
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.utils.constants import OBS_STATE
 from test_cli import BIN, SUPPORT, _policy_flags, _run
 from test_feature_cache import REPO, _build, _config, _setup
 
@@ -177,3 +179,79 @@ def test_a_cache_of_the_previous_format_is_refused_naming_the_format(cache):
     (cache_dir / "meta.json").write_text(json.dumps({**meta, "format": 2}))
     with pytest.raises(ValueError, match="format: cache has 2, needed 3"):
         _open(cache_dir, policy)
+
+
+# --- evaluation -------------------------------------------------------------------------------------------------
+
+
+FETCH_CAMERAS = ["observation.images.front", "observation.images.side"]
+
+
+@pytest.fixture
+def fetch_checkpoint(make_config, tmp_path):
+    """A tiny untrained JEPA-WAM for the Fetch env's features, saved with its processors."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_policy_jepawam.sim.config import STATE_DIM as FETCH_STATE
+
+    config = make_config(camera_keys=FETCH_CAMERAS, input_features={
+        **{cam: PolicyFeature(FeatureType.VISUAL, (3, 48, 48)) for cam in FETCH_CAMERAS},
+        OBS_STATE: PolicyFeature(FeatureType.STATE, (FETCH_STATE,))})
+    torch.manual_seed(0)
+    policy = JepaWamPolicy(config)
+    policy.save_pretrained(tmp_path / "ckpt")
+    for processor in make_pre_post_processors(config, dataset_stats=None):
+        processor.save_pretrained(tmp_path / "ckpt")
+    return tmp_path / "ckpt"
+
+
+def _eval_actions(checkpoint, out, batch_size, monkeypatch) -> tuple[list[np.ndarray], list[str]]:
+    """lerobot-eval in this process: each episode's actions (steps, action_dim), and the instructions seen."""
+    from lerobot.scripts import lerobot_eval
+
+    rollouts, tasks = [], []
+    reset, select = JepaWamPolicy.reset, JepaWamPolicy.select_action
+
+    def record_reset(self):
+        rollouts.append([])
+        reset(self)
+
+    def record_select(self, batch, noise=None):
+        action = select(self, batch, noise)
+        rollouts[-1].append(action.clone())
+        tasks.extend(batch["task"])
+        return action
+
+    monkeypatch.setattr(JepaWamPolicy, "reset", record_reset)
+    monkeypatch.setattr(JepaWamPolicy, "select_action", record_select)
+    monkeypatch.setattr(sys, "argv", [
+        "lerobot-eval", f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=jepawam_fetch",
+        "--env.task=all", "--env.image_size=48", "--env.episode_length=5", "--eval.n_episodes=4",
+        f"--eval.batch_size={batch_size}", "--seed=7", f"--output_dir={out}"])
+    lerobot_eval.main()
+    rollouts = [torch.stack(steps, 1).numpy() for steps in rollouts if steps]  # (rows, steps, action_dim)
+    return [episode for rollout in rollouts for episode in rollout], tasks
+
+
+def test_eval_gives_each_episode_the_same_actions_at_batch_size_4_as_at_1(fetch_checkpoint, tmp_path, monkeypatch):
+    together, tasks = _eval_actions(fetch_checkpoint, tmp_path / "b4", 4, monkeypatch)
+    alone, _ = _eval_actions(fetch_checkpoint, tmp_path / "b1", 1, monkeypatch)
+    assert len({len(task) for task in tasks}) > 1  # one batch held instructions of different lengths
+    assert len(together) == len(alone) == 4
+    for episode, (a, b) in enumerate(zip(together, alone, strict=True)):
+        np.testing.assert_allclose(a[: len(b)], b, atol=1e-5, err_msg=f"episode {episode}")
+    assert not np.allclose(together[0], together[1])  # episodes do not share their noise
+
+
+def test_select_action_noise_is_per_episode_and_ignores_its_batch_mates(make_config):
+    """The same observation draws the same chunks alone or beside another one; after reset, again the same."""
+    torch.manual_seed(0)
+    policy = JepaWamPolicy(make_config()).eval()
+    pair = observation(make_batch())
+    first = {k: v[:1] for k, v in pair.items()}
+    runs = []
+    for obs in (pair, first, pair):
+        policy.reset()
+        runs.append(torch.stack([policy.select_action(obs) for _ in range(4)]))  # two chunks
+    torch.testing.assert_close(runs[0][:, :1], runs[1], atol=1e-5, rtol=1e-5)
+    assert torch.equal(runs[0], runs[2])

@@ -31,6 +31,7 @@ from .action_expert import FlowMatchingActionExpert
 from .camera_frames import camera_frames
 from .checkpoint_files import check_qwen_files, read_safetensors, save_atomically
 from .configuration_jepawam import JepaWamConfig
+from .episode_noise import EpisodeNoise
 from .feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
 from .representation import encode_current, joint_target, warn_if_offset_exceeds_episodes
@@ -184,6 +185,7 @@ class JepaWamPolicy(PreTrainedPolicy):
             for module in (self.model.encoder, self.model.predictor.llm, self.model.action_expert.model):
                 module.compile()  # in place: the state dict keeps its keys
         self._feature_cache: FeatureCache | None = None  # opened on the first training batch that needs it
+        self._episode_noise = EpisodeNoise(config.chunk_size, config.action_dim)
         self.reset()
 
     def get_optim_params(self) -> list[nn.Parameter]:
@@ -194,6 +196,7 @@ class JepaWamPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._episode_noise.reset()
 
     # --- batch plumbing -------------------------------------------------------------------------
 
@@ -280,6 +283,8 @@ class JepaWamPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         if not self._action_queue:
+            if noise is None:  # the same actions per episode whatever the eval batch size
+                noise = self._episode_noise.draw(batch, len(batch[OBS_STATE]), self.rng_seed.device)
             chunk = self.predict_action_chunk(batch, noise=noise)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))  # queue of (B, action_dim) steps
         return self._action_queue.popleft()
