@@ -2,6 +2,7 @@
 `pip install`, `lerobot-train`, `--resume=true`, and `lerobot-eval --policy.path` on a checkpoint
 directory that is all the eval machine has."""
 
+import contextlib
 import json
 import os
 import re
@@ -22,7 +23,7 @@ BIN = Path(sys.executable).parent
 SUPPORT = Path(__file__).parent / "support"
 
 
-def _run(cmd: list[str], cwd: Path, timeout: int = 600) -> str:
+def _run(cmd: list[str], cwd: Path, timeout: int = 600, on_failure=lambda: "") -> str:
     pythonpath = os.pathsep.join(filter(None, [str(SUPPORT), os.environ.get("PYTHONPATH")]))
     env = os.environ | {"PYTHONPATH": pythonpath, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled",
                         "OMP_NUM_THREADS": "2", "GLOO_SOCKET_IFNAME": "lo"}
@@ -35,14 +36,24 @@ def _run(cmd: list[str], cwd: Path, timeout: int = 600) -> str:
         except subprocess.TimeoutExpired:
             # torchrun starts each rank in a session of its own, so the whole tree is killed, not a group.
             tree = psutil.Process(proc.pid)
-            for p in [*tree.children(recursive=True), tree]:
-                p.kill()
+            alive = tree.children(recursive=True)
+            ranks = sorted(_rank_of(p) for p in alive)
+            for p in [*alive, tree]:
+                with contextlib.suppress(psutil.NoSuchProcess):
+                    p.kill()
             proc.wait()
-            pytest.fail(f"timed out after {timeout}s: {' '.join(cmd)}\n{out.read_text()[-3000:]}\n"
-                        f"{err.read_text()[-5000:]}")
+            pytest.fail(f"timed out after {timeout}s (ranks still running: {ranks}): {' '.join(cmd)}\n"
+                        f"{on_failure()}\n{out.read_text()[-3000:]}\n{err.read_text()[-5000:]}")
     stdout, stderr = out.read_text(), err.read_text()
-    assert proc.returncode == 0, f"{' '.join(cmd)}\n--- stdout\n{stdout[-4000:]}\n--- stderr\n{stderr[-6000:]}"
+    assert proc.returncode == 0, (f"{' '.join(cmd)}\n{on_failure()}\n--- stdout\n{stdout[-4000:]}\n"
+                                  f"--- stderr\n{stderr[-6000:]}")
     return stdout + stderr
+
+
+def _rank_of(process: psutil.Process) -> str:
+    with contextlib.suppress(psutil.Error):
+        return process.environ().get("RANK", f"pid {process.pid}")
+    return f"pid {process.pid}"
 
 
 def _free_port() -> int:
@@ -163,7 +174,8 @@ def test_resume_is_exact(tmp_path, backbones):
 @pytest.mark.slow
 def test_two_process_training_keeps_ranks_identical(tmp_path, backbones):
     """torchrun x2 (gloo, CPU) through lerobot-train: identical parameters on both ranks after every step,
-    and the same logged keys on every rank and step (LeRobot all-reduces them)."""
+    and the same logged keys on every rank and step (LeRobot all-reduces them). Ends within BOUND_S whatever
+    happens: a rank that hangs dumps its stacks and exits, and the failure names it."""
     data = write_dataset(tmp_path / "data")
     probe = tmp_path / "probe"
     probe.mkdir()
@@ -173,17 +185,26 @@ def test_two_process_training_keeps_ranks_identical(tmp_path, backbones):
            "--policy.type=jepa_wam", *_policy_flags(backbones), "--dataset.repo_id=local/jepawam_toy",
            f"--dataset.root={data}", "--batch_size=1", "--num_workers=0", "--log_freq=1", "--steps=3",
            "--save_checkpoint=false", "--wandb.enable=false", f"--output_dir={tmp_path / 'out'}"]
-    env_probe = {"JEPAWAM_PROBE_DIR": str(probe)}
-    os.environ.update(env_probe)
+    bound_s, rank_deadline_s = 240, 180  # a run takes ~15 s alone; the margin is for a loaded machine
+    os.environ.update({"JEPAWAM_PROBE_DIR": str(probe), "JEPAWAM_RANK_DEADLINE_S": str(rank_deadline_s)})
     try:
-        log = _run(cmd, tmp_path, timeout=300)
+        log = _run(cmd, tmp_path, timeout=bound_s, on_failure=lambda: _hung_ranks(probe))
     finally:
         os.environ.pop("JEPAWAM_PROBE_DIR")
+        os.environ.pop("JEPAWAM_RANK_DEADLINE_S")
     assert "2 x 1 = 2" in log or "Effective batch size" in log
     ranks = [[json.loads(line) for line in (probe / f"rank{r}.jsonl").read_text().splitlines()] for r in (0, 1)]
     assert len(ranks[0]) == len(ranks[1]) == 3
     assert [s["params"] for s in ranks[0]] == [s["params"] for s in ranks[1]]
     assert all(s["logged"] == ["action_loss", "transition_loss"] for r in ranks for s in r)
+
+
+def _hung_ranks(probe: Path) -> str:
+    """The stacks of every rank that outlived its deadline (faulthandler wrote them before it exited)."""
+    dumps = {path.stem: path.read_text() for path in sorted(probe.glob("rank*.stacks")) if path.stat().st_size}
+    if not dumps:
+        return "no rank reached its deadline"
+    return "\n".join(f"--- {rank} hung; its threads:\n{stacks}" for rank, stacks in dumps.items())
 
 
 def test_env_type_resolves_through_lerobot_parser_after_install(tmp_path):

@@ -34,6 +34,7 @@ from .configuration_jepawam import JepaWamConfig
 from .episode_noise import EpisodeNoise
 from .feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
+from .process_group_exit import hold_process_group_until_exit
 from .representation import encode_current, joint_target, warn_if_offset_exceeds_episodes
 from .transition_head import TransitionHead, patch_cosine_distance
 from .vjepa import build_encoder, load_pretrained
@@ -168,6 +169,7 @@ class JepaWamPolicy(PreTrainedPolicy):
                  from_checkpoint_dir: str | None = None, **kwargs):
         super().__init__(config)
         config.validate_features()
+        hold_process_group_until_exit()  # else a gloo run may hang on exit
         self.config = config
         # Decided once, for the device lerobot places the policy on (`config.device`).
         self.compute_dtype = compute_dtype(config, torch.device(config.device).type)

@@ -30,6 +30,7 @@ from torch import Tensor, nn
 from .checkpoint_files import read_safetensors
 from .configuration_pi05jepa import PI05JepaConfig
 from .feature_cache import FeatureCache, frame_index, open_checked
+from .process_group_exit import hold_process_group_until_exit
 from .processor_pi05jepa import future_key
 from .representation import joint_target, warn_if_offset_exceeds_episodes
 from .tiny import tiny_pi05
@@ -152,6 +153,7 @@ class PI05JepaPolicy(PI05Policy):
         require_package("transformers", extra="pi")
         PreTrainedPolicy.__init__(self, config)
         config.validate_features()
+        hold_process_group_until_exit()  # else a gloo run may hang on exit
         self.config = config
         self.init_rtc_processor()
         self.model = PI05JepaPytorch(config, rtc_processor=self.rtc_processor)

@@ -1,6 +1,10 @@
 """`lerobot-train`, with a probe that records, per rank and optimizer step, a digest of every parameter
-and the keys the policy logged. Multi-process tests launch it with torchrun and compare the ranks."""
+and the keys the policy logged. Multi-process tests launch it with torchrun and compare the ranks.
 
+A rank still running JEPAWAM_RANK_DEADLINE_S seconds after it started writes the stacks of all its threads to
+`rank<N>.stacks` in the probe directory and exits, so that a hang ends and says where it was."""
+
+import faulthandler
 import hashlib
 import json
 import os
@@ -15,6 +19,8 @@ RANK = int(os.environ.get("RANK", "0"))
 _forward = JepaWamPolicy.forward
 _update = JepaWamPolicy.update
 _logged: list[list[str]] = []
+_stacks = open(os.path.join(PROBE_DIR, f"rank{RANK}.stacks"), "w")  # noqa: SIM115 (open until the process ends)
+faulthandler.dump_traceback_later(float(os.environ["JEPAWAM_RANK_DEADLINE_S"]), exit=True, file=_stacks)
 
 
 def forward(self, batch):
