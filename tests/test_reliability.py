@@ -224,6 +224,8 @@ def _eval_actions(checkpoint, out, batch_size, monkeypatch) -> tuple[list[np.nda
 
     monkeypatch.setattr(JepaWamPolicy, "reset", record_reset)
     monkeypatch.setattr(JepaWamPolicy, "select_action", record_select)
+    run_all = lerobot_eval.eval_policy_all  # without rendering videos, which only cost time here
+    monkeypatch.setattr(lerobot_eval, "eval_policy_all", lambda **kw: run_all(**kw | {"max_episodes_rendered": 0}))
     monkeypatch.setattr(sys, "argv", [
         "lerobot-eval", f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=jepawam_fetch",
         "--env.task=all", "--env.image_size=48", "--env.episode_length=5", "--eval.n_episodes=4",
