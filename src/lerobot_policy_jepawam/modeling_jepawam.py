@@ -30,9 +30,13 @@ from safetensors.torch import load_model
 from torch import Tensor, nn
 
 from .action_expert import FlowMatchingActionExpert
+from .camera_frames import camera_frames
+from .checkpoint_files import check_qwen_files, read_safetensors, save_atomically
 from .configuration_jepawam import JepaWamConfig
+from .episode_noise import EpisodeNoise
 from .feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
+from .process_group_exit import hold_process_group_until_exit
 from .realtime_chunking import RealTimeChunking, RTCArguments
 from .representation import encode_current, transition_target, warn_if_offset_exceeds_episodes
 from .transition_head import build_transition_head
@@ -105,28 +109,6 @@ class JepaWamModel(nn.Module):
         return self.action_expert.sample(c_t, state, noise, c_mask, guidance)
 
 
-def camera_frames(config: JepaWamConfig, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
-    """Stack `camera_keys` in order -> current (B, V, 3, H, W) and, with a time axis, future frames."""
-    current, future = [], []
-    for key in config.camera_keys:
-        if key not in batch:
-            cams = sorted(k for k in batch if k.startswith("observation.image"))
-            raise KeyError(f"camera `{key}` is missing from the batch (cameras present: {cams}); the policy "
-                           "was configured with `camera_keys` in this order — rename the input with "
-                           "`--rename_map` or retrain with other `camera_keys`.")
-        img = batch[key]
-        expected = tuple(config.input_features[key].shape)
-        if not torch.is_floating_point(img) or img.shape[-3:] != expected:
-            raise ValueError(f"`{key}` must be float images in [0, 1] shaped (..., {', '.join(map(str, expected))}) "
-                             f"(channels first), got {img.dtype} {tuple(img.shape)}")
-        if img.ndim == 5:
-            current.append(img[:, 0])
-            future.append(img[:, -1])
-        else:
-            current.append(img)
-    return torch.stack(current, 1), (torch.stack(future, 1) if future else None)
-
-
 def cpu_has_native(dtype: torch.dtype) -> bool:
     """Whether this CPU multiplies `dtype` matrices in hardware (AMX, AVX-512 BF16/FP16): there they run several
     times faster than fp32; elsewhere emulated half precision is slower than fp32."""
@@ -194,6 +176,7 @@ class JepaWamPolicy(RealTimeChunking, PreTrainedPolicy):
                  from_checkpoint_dir: str | None = None, **kwargs):
         super().__init__(config)
         config.validate_features()
+        hold_process_group_until_exit()  # else a gloo run may hang on exit
         self.config = config
         # Decided once, for the device lerobot places the policy on (`config.device`).
         self.compute_dtype = compute_dtype(config, torch.device(config.device).type)
@@ -212,6 +195,7 @@ class JepaWamPolicy(RealTimeChunking, PreTrainedPolicy):
                 module.compile()  # in place: the state dict keeps its keys
         self._feature_cache: FeatureCache | None = None  # opened on the first training batch that needs it
         self.init_rtc_processor()
+        self._episode_noise = EpisodeNoise(config.chunk_size, config.action_dim)
         self.reset()
 
     def get_optim_params(self) -> list[nn.Parameter]:
@@ -222,6 +206,7 @@ class JepaWamPolicy(RealTimeChunking, PreTrainedPolicy):
 
     def reset(self) -> None:
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._episode_noise.reset()
 
     # --- batch plumbing -------------------------------------------------------------------------
 
@@ -311,6 +296,8 @@ class JepaWamPolicy(RealTimeChunking, PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         if not self._action_queue:
+            if noise is None:  # the same actions per episode whatever the eval batch size
+                noise = self._episode_noise.draw(batch, len(batch[OBS_STATE]), self.rng_seed.device)
             chunk = self.predict_action_chunk(batch, noise=noise)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))  # queue of (B, action_dim) steps
         return self._action_queue.popleft()
@@ -321,8 +308,12 @@ class JepaWamPolicy(RealTimeChunking, PreTrainedPolicy):
         if self.config.deploy_only:  # Qwen's base weights now include LoRA, which a reload would add again
             raise ValueError("a `deploy_only` policy cannot be saved: its LoRA is merged into Qwen's weights. Save or "
                              "push the checkpoint it was loaded from.")
-        super()._save_pretrained(save_directory, state_dict=state_dict)
-        save_qwen_files(self.model.predictor, Path(save_directory) / QWEN_SUBDIR)
+
+        def write(staging: Path) -> None:
+            super(JepaWamPolicy, self)._save_pretrained(staging, state_dict=state_dict)
+            save_qwen_files(self.model.predictor, staging / QWEN_SUBDIR)
+
+        save_atomically(save_directory, write)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: str | Path, *, config: PreTrainedConfig | None = None,
@@ -339,9 +330,7 @@ class JepaWamPolicy(RealTimeChunking, PreTrainedPolicy):
 
             qwen_dir = Path(snapshot_download(str(pretrained_name_or_path), allow_patterns=[f"{QWEN_SUBDIR}/*"],
                                               **hub)) / QWEN_SUBDIR
-        if not (qwen_dir / "config.json").is_file():
-            raise FileNotFoundError(f"{pretrained_name_or_path} has no `{QWEN_SUBDIR}/config.json`: not a "
-                                    "JEPA-WAM checkpoint saved by this package")
+        check_qwen_files(pretrained_name_or_path, qwen_dir)
         return super().from_pretrained(pretrained_name_or_path, config=config, from_checkpoint_dir=str(qwen_dir),
                                        **hub, **kwargs)
 
@@ -349,8 +338,8 @@ class JepaWamPolicy(RealTimeChunking, PreTrainedPolicy):
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         # A key mismatch would leave part of the policy randomly initialised: refuse it loudly.
         try:
-            missing, unexpected = load_model(model, model_file, strict=False,
-                                             device=resolve_safetensors_device(map_location))
+            missing, unexpected = read_safetensors(model_file, lambda f: load_model(
+                model, f, strict=False, device=resolve_safetensors_device(map_location)))
         except RuntimeError as err:
             if "size mismatch" not in str(err):
                 raise

@@ -27,8 +27,10 @@ from lerobot.utils.import_utils import require_package
 from safetensors.torch import load_file
 from torch import Tensor, nn
 
+from .checkpoint_files import read_safetensors
 from .configuration_pi05jepa import PI05JepaConfig
 from .feature_cache import FeatureCache, frame_index, open_checked
+from .process_group_exit import hold_process_group_until_exit
 from .processor_pi05jepa import future_key
 from .representation import joint_target, warn_if_offset_exceeds_episodes
 from .tiny import tiny_pi05
@@ -151,6 +153,7 @@ class PI05JepaPolicy(PI05Policy):
         require_package("transformers", extra="pi")
         PreTrainedPolicy.__init__(self, config)
         config.validate_features()
+        hold_process_group_until_exit()  # else a gloo run may hang on exit
         self.config = config
         self.init_rtc_processor()
         self.model = PI05JepaPytorch(config, rtc_processor=self.rtc_processor)
@@ -271,7 +274,8 @@ class PI05JepaPolicy(PI05Policy):
 
     @classmethod
     def _load_as_safetensor(cls, model: "PI05JepaPolicy", model_file: str, map_location: str, strict: bool):
-        model.load_checkpoint_state(load_file(model_file), source=model_file)
+        state_dict = read_safetensors(model_file, load_file)
+        model.load_checkpoint_state(state_dict, source=model_file)
         return model
 
     def load_checkpoint_state(self, state_dict: dict[str, Tensor], source: str = "state dict") -> None:
