@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .vjepa import VJEPA_PRESETS, RoPE3D, VJEPABlock, VJEPAEncoder, build_encoder, load_checkpoint_file, preprocess
+from .vjepa import VJEPA_PRESETS, RoPE3D, VJEPABlock, build_encoder, load_checkpoint_file, preprocess
 
 logger = logging.getLogger(__name__)
 

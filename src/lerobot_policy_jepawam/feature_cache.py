@@ -31,7 +31,8 @@ import torch
 from torch import Tensor
 
 from .camera_frames import camera_frames
-from .representation import encode_current, transition_target as encode_target
+from .representation import encode_current
+from .representation import transition_target as encode_target
 from .vjepa import PREPROCESSING, VJEPAEncoder
 
 logger = logging.getLogger(__name__)
