@@ -2,13 +2,14 @@
 starts with `lerobot_policy_`), so it only registers the configs: the policies `jepa_wam` and `pi05_jepa`
 and the env `jepawam_fetch`. Model and simulator code load on demand.
 
-The pi05_jepa processor module is imported too: its registered step must be known before a saved
+The processor modules are imported too: their registered steps must be known before a saved
 pipeline (lerobot-eval, resume) is loaded, and it costs nothing more than the pi05 modules that
 `lerobot.policies` imports anyway."""
 
 from .configuration_jepawam import JepaWamConfig
 from .configuration_pi05jepa import PI05JepaConfig
+from .processor_jepawam import ClampStateStep
 from .processor_pi05jepa import Pi05JepaSplitFutureFrameStep
 from .sim.config import JepaWamFetchEnvConfig
 
-__all__ = ["JepaWamConfig", "JepaWamFetchEnvConfig", "PI05JepaConfig", "Pi05JepaSplitFutureFrameStep"]
+__all__ = ["ClampStateStep", "JepaWamConfig", "JepaWamFetchEnvConfig", "PI05JepaConfig", "Pi05JepaSplitFutureFrameStep"]

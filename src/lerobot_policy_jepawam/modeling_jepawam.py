@@ -29,6 +29,7 @@ from torch import Tensor, nn
 
 from .action_expert import FlowMatchingActionExpert
 from .configuration_jepawam import JepaWamConfig
+from .dataset_statistics import use_global_statistics
 from .feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
 from .representation import encode_current, joint_target, warn_if_offset_exceeds_episodes
@@ -188,6 +189,8 @@ class JepaWamPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
+        if dataset_meta is not None:  # lerobot-train builds the processors from `dataset_meta.stats` next
+            use_global_statistics(dataset_meta)
         # Decided once, for the device lerobot places the policy on (`config.device`).
         self.compute_dtype = compute_dtype(config, torch.device(config.device).type)
         self.model = JepaWamModel(config, from_checkpoint_dir, self.compute_dtype)

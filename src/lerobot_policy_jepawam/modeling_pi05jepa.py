@@ -28,6 +28,7 @@ from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from .configuration_pi05jepa import PI05JepaConfig
+from .dataset_statistics import use_global_statistics
 from .feature_cache import FeatureCache, frame_index, open_checked
 from .processor_pi05jepa import future_key
 from .representation import joint_target, warn_if_offset_exceeds_episodes
@@ -152,6 +153,8 @@ class PI05JepaPolicy(PI05Policy):
         PreTrainedPolicy.__init__(self, config)
         config.validate_features()
         self.config = config
+        if dataset_meta is not None:  # lerobot-train builds the processors from `dataset_meta.stats` next
+            use_global_statistics(dataset_meta)
         self.init_rtc_processor()
         self.model = PI05JepaPytorch(config, rtc_processor=self.rtc_processor)
         if config.gradient_checkpointing:

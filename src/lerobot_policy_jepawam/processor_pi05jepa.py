@@ -29,6 +29,8 @@ from lerobot.processor import (
 from lerobot.utils.constants import OBS_IMAGES
 
 from .configuration_pi05jepa import PI05JepaConfig
+from .dataset_statistics import use_global_statistics
+from .processor_jepawam import ClampStateStep
 
 FUTURE_SUFFIX = ".future"
 
@@ -86,9 +88,14 @@ Pipelines = tuple[
 def make_pi05_jepa_pre_post_processors(
     config: PI05JepaConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+    dataset_meta: Any | None = None,
 ) -> Pipelines:
     """pi05's pipeline (`make_pi05_pre_post_processors`, step for step) with the future-frame split after
-    batching and the tokenizer taken from `config.tokenizer_name`."""
+    batching, the normalised state clamped to [-1, 1] and the tokenizer taken from `config.tokenizer_name`.
+    Statistics as in `make_jepa_wam_pre_post_processors`: global ones, from `dataset_meta` where given."""
+    if dataset_meta is not None:
+        use_global_statistics(dataset_meta)
+        dataset_stats = dataset_meta.stats
     return _pipelines(config, dataset_stats, future_cameras=config.target_cameras)
 
 
@@ -117,6 +124,7 @@ def _pipelines(config: PI05JepaConfig, dataset_stats: dict | None, future_camera
         Pi05JepaSplitFutureFrameStep(camera_keys=future_cameras),
         relative_step,
         steps.normalize,  # before the state tokenizer, which bins the normalised state
+        ClampStateStep(),
         Pi05PrepareStateTokenizerProcessorStep(max_state_dim=config.max_state_dim),
         TokenizerProcessorStep(
             tokenizer_name=config.tokenizer_name,

@@ -6,6 +6,9 @@ successful rollouts are kept; the success rate of the (noisy) rollouts is printe
 
     jepawam-demos --env.task=reach,push,pick_place --num_episodes=1200,100,100 --repo_id=local/fetch --root=DIR
 
+meta/stats.json holds the quantiles of all frames for state and action (`dataset_statistics`), not LeRobot's
+per-episode averages.
+
 `--num_episodes` is one count for every task or one per task. Training samples frames, not episodes, and a reach
 takes about 3 steps where a push or a pick-and-place takes about 20: counts per task set each task's share.
 """
@@ -17,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..dataset_statistics import write_statistics
 from .config import CAMERA_NAMES, STATE_DIM, TASK_NAMES, split_tasks
 
 
@@ -85,6 +89,7 @@ def record(episodes: dict[str, int], repo_id: str, root: Path, image_size: int =
         rates[task] = kept / num_episodes
         env.close()
     dataset.finalize()
+    write_statistics(root, dataset.meta.features)
     return rates
 
 

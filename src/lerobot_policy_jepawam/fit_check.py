@@ -1,0 +1,149 @@
+"""`jepawam-fit-check`: does a trained policy use what its inputs carry, and do its statistics fit its data?
+
+For a checkpoint and a LeRobotDataset it reports, on held-out episodes and in the checkpoint's normalised
+units, the mean squared error of the first action of the policy's chunk to the expert's, beside two
+baselines fitted on the other episodes: ridge regression from the normalised state, and the mean action.
+A policy worse than the state-only ridge has not learnt what its state alone tells it. It also reports the
+share of the dataset's frames that the checkpoint's normaliser puts beyond ±1.5 (state before its clamp),
+and warns above a few percent: LeRobot 0.6.1's stored statistics fail this check on most datasets.
+
+    jepawam-fit-check --policy.path=outputs/train/.../pretrained_model --dataset.repo_id=local/fetch \\
+        --dataset.root=DIR [--heldout_every=10] [--max_frames=256]
+
+Held-out episodes are those the run's `--dataset.episodes` left out, where its train_config.json names some;
+else every `heldout_every`-th episode, which the policy then was trained on (the report says so).
+"""
+
+import argparse
+import json
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.processor import NormalizerProcessorStep
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from .dataset_statistics import RANGE_LIMIT, beyond_range, normalise, read_frames, warn_if_out_of_range
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class FitReport:
+    heldout_episodes: list[int]
+    heldout_in_training: bool
+    frames: int
+    policy_mse: float
+    ridge_mse: float
+    mean_action_mse: float
+    beyond_range: dict[str, float]  # share of all frames beyond ±RANGE_LIMIT under the checkpoint's stats
+    warnings: list[str]
+
+
+def ridge_fit(x: np.ndarray, y: np.ndarray, alpha: float = 1e-3) -> np.ndarray:
+    """Weights (D+1, A) of y ≈ [x, 1] @ W, the bias not penalised."""
+    xb = np.hstack([x, np.ones((len(x), 1))])
+    penalty = alpha * len(x) * np.diag([1.0] * x.shape[1] + [0.0])
+    return np.linalg.solve(xb.T @ xb + penalty, xb.T @ y)
+
+
+def ridge_predict(weights: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return np.hstack([x, np.ones((len(x), 1))]) @ weights
+
+
+def checkpoint_stats(preprocessor) -> dict[str, dict[str, np.ndarray]]:
+    step = next(s for s in preprocessor.steps if isinstance(s, NormalizerProcessorStep))
+    stats: dict[str, dict[str, np.ndarray]] = {}
+    for name, value in step.state_dict().items():  # flat "<feature>.<stat>" names
+        key, stat = name.rsplit(".", 1)
+        stats.setdefault(key, {})[stat] = value.cpu().numpy()
+    return stats
+
+
+def _heldout(path: Path, total: int, every: int) -> tuple[list[int], bool]:
+    config = path / "train_config.json"
+    trained = json.loads(config.read_text())["dataset"].get("episodes") if config.is_file() else None
+    if trained:
+        return sorted(set(range(total)) - set(trained)), False
+    return list(range(every - 1, total, every)) or [total - 1], True
+
+
+def policy_first_actions(policy, preprocessor, dataset, indices: list[int], batch_size: int = 16):
+    """(first actions of the policy's chunks, expert actions), both normalised by `preprocessor`."""
+    predicted, expert = [], []
+    for start in range(0, len(indices), batch_size):
+        items = [dataset[i] for i in indices[start:start + batch_size]]
+        batch = preprocessor(torch.utils.data.default_collate(items))
+        with torch.no_grad():
+            predicted.append(policy.predict_action_chunk(batch)[:, 0].float().cpu())
+        expert.append(batch[ACTION].reshape(len(items), -1).float().cpu())
+    return torch.cat(predicted).numpy(), torch.cat(expert).numpy()
+
+
+def fit_report(policy_path: Path, repo_id: str, root: Path | None = None, heldout_every: int = 10,
+               max_frames: int = 256, seed: int = 0, device: str = "cpu") -> FitReport:
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    policy_path = Path(policy_path)
+    config = PreTrainedConfig.from_pretrained(policy_path)
+    config.device = device
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(policy_path),
+                                               preprocessor_overrides={"device_processor": {"device": device}})
+    stats = checkpoint_stats(preprocessor)
+    dataset = LeRobotDataset(repo_id, root=root)
+    meta = dataset.meta
+    frames = read_frames(meta.root, meta.features, [OBS_STATE, ACTION])
+    state, action = (normalise(frames[k], stats[k]) for k in (OBS_STATE, ACTION))
+    beyond = {k: beyond_range(frames[k], stats[k]) for k in (OBS_STATE, ACTION)}
+    warnings = warn_if_out_of_range(beyond, f"the statistics saved in {policy_path}")
+
+    heldout, in_training = _heldout(policy_path, meta.total_episodes, heldout_every)
+    episode = read_frames(meta.root, meta.features, ["episode_index"])["episode_index"][:, 0]
+    test = np.isin(episode, heldout)
+    clamped = np.clip(state, -1.0, 1.0)  # what the policy's clamp step hands it
+    weights = ridge_fit(clamped[~test], action[~test])
+    test_indices = np.flatnonzero(test)
+    rng = np.random.default_rng(seed)
+    if len(test_indices) > max_frames:
+        test_indices = np.sort(rng.choice(test_indices, max_frames, replace=False))
+
+    policy = get_policy_class(config.type).from_pretrained(policy_path, config=config).eval()
+    torch.manual_seed(seed)
+    predicted, expert = policy_first_actions(policy, preprocessor, dataset, test_indices.tolist())
+    ridge = ridge_predict(weights, clamped[test_indices])
+    return FitReport(
+        heldout_episodes=heldout, heldout_in_training=in_training, frames=len(test_indices),
+        policy_mse=float(np.mean((predicted - expert) ** 2)),
+        ridge_mse=float(np.mean((ridge - action[test_indices]) ** 2)),
+        mean_action_mse=float(np.mean((action[~test].mean(0) - action[test_indices]) ** 2)),
+        beyond_range=beyond, warnings=warnings)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy.path", dest="path", type=Path, required=True)
+    parser.add_argument("--dataset.repo_id", dest="repo_id", required=True)
+    parser.add_argument("--dataset.root", dest="root", type=Path, default=None)
+    parser.add_argument("--heldout_every", type=int, default=10)
+    parser.add_argument("--max_frames", type=int, default=256, help="held-out frames the policy is run on")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--json", type=Path, default=None, help="also write the report there")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    report = fit_report(args.path, args.repo_id, args.root, args.heldout_every, args.max_frames, args.seed,
+                        args.device)
+    where = "episodes it was trained on" if report.heldout_in_training else "episodes held out of its training"
+    print(f"first action vs the expert's on {report.frames} frames of {len(report.heldout_episodes)} {where} "
+          f"(MSE, normalised units): policy {report.policy_mse:.4f} | state-only ridge {report.ridge_mse:.4f} | "
+          f"mean action {report.mean_action_mse:.4f}")
+    if report.policy_mse > report.ridge_mse:
+        print("the policy is worse than a linear map of the state alone: it does not use what its state carries")
+    for key, share in report.beyond_range.items():
+        print(f"{key}: {share:.1%} of frames beyond ±{RANGE_LIMIT} after normalisation")
+    if args.json:
+        args.json.write_text(json.dumps(asdict(report), indent=2))
