@@ -15,6 +15,7 @@ import psutil
 import pytest
 import torch
 from conftest import CAMERAS, TASKS, tiny_overrides, write_dataset
+from test_statistics import assert_global_quantiles, saved_normaliser_stats
 
 from lerobot_policy_jepawam.tiny import write_tiny_qwen, write_tiny_vjepa
 
@@ -86,6 +87,9 @@ def test_train_resume_and_eval_from_a_self_contained_checkpoint(tmp_path):
     assert "action_loss:" in log and transition and min(transition) > 0
     ckpt = out / "checkpoints" / "000004" / "pretrained_model"
     assert (ckpt / "model.safetensors").is_file() and (ckpt / "qwen" / "tokenizer.json").is_file()
+    # Normalised by the quantiles of all frames (not LeRobot's per-episode averages), then the state clamped.
+    assert_global_quantiles(saved_normaliser_stats(ckpt), data)
+    assert "jepa_wam_clamp_state" in (ckpt / "policy_preprocessor.json").read_text()
 
     _run([str(BIN / "lerobot-train"), "--resume=true",
           f"--config_path={out / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}",

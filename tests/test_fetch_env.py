@@ -68,12 +68,15 @@ def test_env_config_builds_vector_envs_per_task():
 
 def test_demos_write_a_lerobot_dataset_with_future_frames(tmp_path):
     import torch
+    from lerobot.datasets.io_utils import load_stats
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from test_statistics import assert_global_quantiles
 
     from lerobot_policy_jepawam.sim.demos import record
 
     rates = record({"reach": 3, "push": 2}, "local/fetch", tmp_path / "data", image_size=32, video=True)
     assert rates["reach"] == 1.0
+    assert_global_quantiles(load_stats(tmp_path / "data"), tmp_path / "data")  # meta/stats.json: all frames
     ds = LeRobotDataset("local/fetch", root=tmp_path / "data",
                         delta_timestamps={"observation.images.front": [0, 8 / 25], "action": [0, 1 / 25]})
     assert ds.meta.total_episodes == 3 + round(2 * rates["push"])

@@ -408,6 +408,9 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
     ckpt = out / "checkpoints" / "000003" / "pretrained_model"
     saved = load_file(ckpt / "model.safetensors")
     assert int(saved["train_step"]) == 3 and not any("norms_block" in k for k in saved)
+    from test_statistics import assert_global_quantiles, saved_normaliser_stats
+
+    assert_global_quantiles(saved_normaliser_stats(ckpt), data)
 
     eval_dir = tmp_path / "eval"
     _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=jepawam_toy",
