@@ -3,7 +3,6 @@ episode; ours are the quantiles of all frames, cached by the dataset's fingerpri
 and the normalised state is clamped. The fit check compares a policy with a state-only ridge and warns on
 statistics that do not describe the data."""
 
-import json
 import logging
 import os
 import shutil
@@ -146,13 +145,18 @@ def test_training_start_replaces_stored_stats_in_place(goal_data, tmp_path, capl
 
 def test_jepawam_stats_rewrites_meta_stats_json(goal_data, tmp_path, capsys):
     root = Path(shutil.copytree(goal_data, tmp_path / "copy"))
-    before = json.loads((root / "meta" / "stats.json").read_text())
+    before = load_stats(root)
+    # What it reports as LeRobot's is what LeRobot stored: its aggregate of the per-episode stats.
+    theirs = ds_stats.lerobot_statistics(root, [OBS_STATE, ACTION])
+    for key in (OBS_STATE, ACTION):
+        for name in ("q01", "q99", "mean"):
+            np.testing.assert_allclose(theirs[key][name], before[key][name], rtol=1e-6, atol=1e-9)
     ds_stats.main([f"--dataset.repo_id={REPO}", f"--dataset.root={root}"])
     after = load_stats(root)
     assert_global_quantiles(after, root)
     assert set(after) == set(before)
     out = capsys.readouterr().out
-    assert "observation.state: frames beyond ±1.5 after normalisation: stored stats" in out and "hf upload" in out
+    assert "observation.state: LeRobot 0.6.1's per-episode averages 100.0%" in out and "hf upload" in out
 
 
 def test_processor_normalises_with_global_stats_then_clamps_the_state(goal_data, make_config, tmp_path):

@@ -151,6 +151,18 @@ def use_global_statistics(dataset_meta, cache_dir: Path | None = None) -> None:
     warn_if_out_of_range(result.beyond_range, "the dataset's global statistics")
 
 
+def lerobot_statistics(root: Path, keys: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    """What LeRobot 0.6.1 stores in meta/stats.json: its aggregate of the per-episode stats in meta/episodes."""
+    from lerobot.datasets.compute_stats import aggregate_stats
+
+    names = ("min", "max", "mean", "std", "count", *QUANTILES)
+    episodes = []
+    for path in sorted((Path(root) / "meta" / "episodes").rglob("*.parquet")):
+        rows = pq.read_table(path, columns=[f"stats/{k}/{n}" for k in keys for n in names]).to_pylist()
+        episodes += [{k: {n: np.asarray(row[f"stats/{k}/{n}"]) for n in names} for k in keys} for row in rows]
+    return aggregate_stats(episodes)
+
+
 def write_statistics(root: Path, features: dict[str, dict] | None = None, cache_dir: Path | None = None) -> dict:
     """Rewrite `root/meta/stats.json` with global statistics for state and action (other entries kept)."""
     from lerobot.datasets.io_utils import load_info, load_stats
@@ -171,15 +183,21 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    stored = LeRobotDatasetMetadata(args.repo_id, root=args.root)
-    if not data_files(stored.root):
+    meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    if not data_files(meta.root):
         LeRobotDataset(args.repo_id, root=args.root, download_videos=False)
-    old = dict(stored.stats or {})
-    new = write_statistics(stored.root, stored.features)
-    frames = read_frames(stored.root, stored.features)
+    ours = write_statistics(meta.root, meta.features)
+    frames = read_frames(meta.root, meta.features)
+    theirs = lerobot_statistics(meta.root, list(frames))
+    print(f"frames normalised beyond ±{RANGE_LIMIT} in some dimension (largest |value|), of "
+          f"{len(next(iter(frames.values())))}:")
     for key, x in frames.items():
-        before = f"{beyond_range(x, old[key]):.1%}" if "q01" in old.get(key, {}) else "n/a"
-        print(f"{key}: frames beyond ±{RANGE_LIMIT} after normalisation: stored stats {before}, "
-              f"global {beyond_range(x, new[key]):.1%}")
-    print(f"wrote {stored.root / 'meta' / 'stats.json'}; share it with "
-          f"`hf upload {args.repo_id} {stored.root / 'meta' / 'stats.json'} meta/stats.json --repo-type=dataset`")
+        print(f"  {key}: LeRobot 0.6.1's per-episode averages {beyond_range(x, theirs[key]):.1%} "
+              f"({np.abs(normalise(x, theirs[key])).max():.3g}); global quantiles {beyond_range(x, ours[key]):.1%} "
+              f"({np.abs(normalise(x, ours[key])).max():.3g})")
+    print(f"wrote {meta.root / 'meta' / 'stats.json'}; share it with "
+          f"`hf upload {args.repo_id} {meta.root / 'meta' / 'stats.json'} meta/stats.json --repo-type=dataset`")
+
+
+if __name__ == "__main__":
+    main()

@@ -147,3 +147,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{key}: {share:.1%} of frames beyond ±{RANGE_LIMIT} after normalisation")
     if args.json:
         args.json.write_text(json.dumps(asdict(report), indent=2))
+
+
+if __name__ == "__main__":
+    main()
