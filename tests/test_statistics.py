@@ -3,6 +3,7 @@ episode; ours are the quantiles of all frames, cached by the dataset's fingerpri
 and the normalised state is clamped. The fit check compares a policy with a state-only ridge and warns on
 statistics that do not describe the data."""
 
+import json
 import logging
 import os
 import shutil
@@ -193,11 +194,11 @@ def test_pi05_jepa_clamps_the_state_before_its_state_tokens(tmp_path):
     assert names[names.index("NormalizerProcessorStep") + 1] == "ClampStateStep"
 
 
-def test_fit_check_compares_with_a_state_ridge_and_warns_on_lerobot_stats(make_config, tmp_path):
+def test_fit_check_compares_with_a_state_ridge_and_warns_on_lerobot_stats(make_config, tmp_path, capsys):
     import torch
     from lerobot.policies.factory import make_policy
 
-    from lerobot_policy_jepawam.fit_check import fit_report
+    from lerobot_policy_jepawam.fit_check import fit_report, main
 
     root = write_goal_dataset(tmp_path / "data", episodes=4, length=10, images=True)
     meta = LeRobotDatasetMetadata(REPO, root=root)
@@ -206,13 +207,17 @@ def test_fit_check_compares_with_a_state_ridge_and_warns_on_lerobot_stats(make_c
     policy = make_policy(make_config(), ds_meta=meta)  # the policy corrects `meta.stats`, as in lerobot-train
     ckpt = tmp_path / "ckpt"
     policy.save_pretrained(ckpt)
-    for stats in (meta.stats, stored):
-        for pipeline in make_jepa_wam_pre_post_processors(policy.config, dataset_stats=stats):
-            pipeline.save_pretrained(ckpt)
-        report = fit_report(ckpt, REPO, root, heldout_every=2, max_frames=6)
-        if stats is stored:
-            break
-        assert report.heldout_episodes == [1, 3] and report.heldout_in_training and report.frames == 6
-        assert report.ridge_mse < 0.1 * report.mean_action_mse  # the action is a linear map of the state
-        assert np.isfinite(report.policy_mse) and report.warnings == []
-    assert OBS_STATE in report.warnings and report.beyond_range[OBS_STATE] > 0.5
+    for pipeline in make_jepa_wam_pre_post_processors(policy.config, dataset_stats=meta.stats):
+        pipeline.save_pretrained(ckpt)
+    report = fit_report(ckpt, REPO, root, heldout_every=2, max_frames=6)
+    assert report.heldout_episodes == [1, 3] and report.heldout_in_training and report.frames == 6
+    assert report.ridge_mse < 0.1 * report.mean_action_mse  # the action is a linear map of the state
+    assert np.isfinite(report.policy_mse) and report.warnings == []
+
+    for pipeline in make_jepa_wam_pre_post_processors(policy.config, dataset_stats=stored):
+        pipeline.save_pretrained(ckpt)
+    main([f"--policy.path={ckpt}", f"--dataset.repo_id={REPO}", f"--dataset.root={root}", "--heldout_every=2",
+          "--max_frames=2", f"--json={tmp_path / 'report.json'}"])
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert OBS_STATE in report["warnings"] and report["beyond_range"][OBS_STATE] > 0.5
+    assert "state-only ridge" in capsys.readouterr().out
