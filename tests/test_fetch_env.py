@@ -24,6 +24,20 @@ def test_reset_step_render_shapes_and_camera_order(task):
     env.close()
 
 
+@pytest.mark.parametrize("task", ["reach", "push"])
+def test_privileged_state_appends_the_true_block_and_target_positions(task):
+    env = FetchLanguageEnv(task, image_size=16, privileged_state=True)
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(env.action_space.sample())
+    truth = env.privileged_state()
+    state = obs["agent_pos"]
+    assert state.shape == (STATE_DIM + 6,) and env.observation_space["agent_pos"].shape == state.shape
+    assert np.allclose(state[-3:], truth["goal"]) and np.allclose(state[-6:-3], truth.get("object", np.zeros(3)))
+    cfg = JepaWamFetchEnvConfig(task=task, privileged_state=True)
+    assert cfg.features["agent_pos"].shape == (STATE_DIM + 6,) and cfg.gym_kwargs["privileged_state"]
+    env.close()
+
+
 def test_each_task_has_its_own_instruction_and_all_mixes_them():
     assert len({instruction for _, instruction in TASKS.values()}) == len(TASKS)
     env = FetchLanguageEnv("all", image_size=32)

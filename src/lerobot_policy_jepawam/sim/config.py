@@ -12,11 +12,16 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 CAMERA_NAMES = ("front", "side")
 TASK_NAMES = ("reach", "push", "pick_place")
 STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
+PRIVILEGED_DIM = 6  # block position (3, zeros in reach) and target position (3): a diagnostic, off by default
 
 
 def split_tasks(tasks: str | None) -> list[str]:
     """`"reach, push"` -> `["reach", "push"]`: the comma lists of `--env.task`."""
     return [t.strip() for t in (tasks or "").split(",") if t.strip()]
+
+
+def state_dim(privileged_state: bool = False) -> int:
+    return STATE_DIM + PRIVILEGED_DIM * privileged_state
 
 
 @EnvConfig.register_subclass("jepawam_fetch")
@@ -27,6 +32,9 @@ class JepaWamFetchEnvConfig(EnvConfig):
     fps: int = 25
     image_size: int = 128
     episode_length: int = 50
+    # Appends the block's and the target's true positions to the state: a diagnostic of the action pathway
+    # (can the policy act on what its state carries?), never used for the quickstart's results.
+    privileged_state: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -36,7 +44,7 @@ class JepaWamFetchEnvConfig(EnvConfig):
                 raise ValueError(f"unknown `env.task` {name!r}: choose from {TASK_NAMES}, a comma list, or 'all'")
         size = (self.image_size, self.image_size, 3)
         self.features = {f"pixels/{cam}": PolicyFeature(FeatureType.VISUAL, size) for cam in CAMERA_NAMES}
-        self.features["agent_pos"] = PolicyFeature(FeatureType.STATE, (STATE_DIM,))
+        self.features["agent_pos"] = PolicyFeature(FeatureType.STATE, (state_dim(self.privileged_state),))
         self.features[ACTION] = PolicyFeature(FeatureType.ACTION, (4,))
         self.features_map = {f"pixels/{cam}": f"{OBS_IMAGES}.{cam}" for cam in CAMERA_NAMES}
         self.features_map |= {"agent_pos": OBS_STATE, ACTION: ACTION}
@@ -47,7 +55,8 @@ class JepaWamFetchEnvConfig(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {"image_size": self.image_size, "episode_length": self.episode_length}
+        return {"image_size": self.image_size, "episode_length": self.episode_length,
+                "privileged_state": self.privileged_state}
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         from .fetch_env import FetchLanguageEnv

@@ -21,15 +21,15 @@ import numpy as np
 from tqdm import tqdm
 
 from ..dataset_statistics import write_statistics
-from .config import CAMERA_NAMES, STATE_DIM, TASK_NAMES, split_tasks
+from .config import CAMERA_NAMES, TASK_NAMES, split_tasks, state_dim
 
 
-def dataset_features(image_size: int, video: bool) -> dict:
+def dataset_features(image_size: int, video: bool, privileged_state: bool = False) -> dict:
     image = {"dtype": "video" if video else "image", "shape": (image_size, image_size, 3),
              "names": ["height", "width", "channels"]}
     return {
         **{f"observation.images.{cam}": dict(image) for cam in CAMERA_NAMES},
-        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
+        "observation.state": {"dtype": "float32", "shape": (state_dim(privileged_state),), "names": None},
         "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "gripper"]},
     }
 
@@ -47,7 +47,7 @@ def episodes_per_task(tasks: list[str], num_episodes: str) -> dict[str, int]:
 
 def record(episodes: dict[str, int], repo_id: str, root: Path, image_size: int = 128,
            episode_length: int = 50, dart_noise: float = 0.3, video: bool = True, seed: int = 0,
-           overwrite: bool = False) -> dict[str, float]:
+           overwrite: bool = False, privileged_state: bool = False) -> dict[str, float]:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from .experts import expert_action
@@ -57,12 +57,13 @@ def record(episodes: dict[str, int], repo_id: str, root: Path, image_size: int =
         if not overwrite:
             raise FileExistsError(f"{root} exists; pass --overwrite to replace it or choose another --root")
         shutil.rmtree(root)
-    dataset = LeRobotDataset.create(repo_id, fps=25, features=dataset_features(image_size, video), root=root,
+    dataset = LeRobotDataset.create(repo_id, fps=25, features=dataset_features(image_size, video, privileged_state), root=root,
                                     use_videos=video)
     rng = np.random.default_rng(seed)
     rates = {}
     for task, num_episodes in episodes.items():
-        env = FetchLanguageEnv(task, image_size=image_size, episode_length=episode_length)
+        env = FetchLanguageEnv(task, image_size=image_size, episode_length=episode_length,
+                               privileged_state=privileged_state)
         kept = 0
         bar = tqdm(range(num_episodes), desc=f"demos {task}", unit="ep")
         for episode in bar:
@@ -106,6 +107,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--video", action=argparse.BooleanOptionalAction, default=True,
                         help="store cameras as videos (default) or as PNG frames")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--env.privileged_state", dest="privileged_state", action="store_true",
+                        help="append the block's and target's true positions to the state (a diagnostic only)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     tasks = split_tasks(args.task)
@@ -117,7 +120,7 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as err:
         parser.error(str(err))
     rates = record(episodes, args.repo_id, args.root, args.image_size, args.episode_length,
-                   args.dart_noise, args.video, args.seed, args.overwrite)
+                   args.dart_noise, args.video, args.seed, args.overwrite, args.privileged_state)
     for task, rate in rates.items():
         print(f"expert success with DART noise {args.dart_noise}: {task} {rate:.0%} "
               f"({round(rate * episodes[task])}/{episodes[task]} episodes kept)")

@@ -19,7 +19,7 @@ from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlace
 from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
 from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
 
-from .config import CAMERA_NAMES, STATE_DIM
+from .config import CAMERA_NAMES, state_dim
 
 TASKS = {
     "reach": (MujocoFetchReachEnv, "reach the red target with the gripper"),
@@ -38,19 +38,21 @@ EPISODE_LENGTH = 50
 class FetchLanguageEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
 
-    def __init__(self, task: str = "reach", image_size: int = 128, episode_length: int = EPISODE_LENGTH):
+    def __init__(self, task: str = "reach", image_size: int = 128, episode_length: int = EPISODE_LENGTH,
+                 privileged_state: bool = False):
         if task != "all" and task not in TASKS:
             raise ValueError(f"unknown task {task!r}: choose one of {sorted(TASKS)} or 'all'")
         self.task_choice = task
         self.image_size = image_size
         self._max_episode_steps = episode_length
+        self.privileged = privileged_state
         self._sims: dict = {}
         self._renderers: dict[str, mujoco.Renderer] = {}
         self.observation_space = gym.spaces.Dict({
             "pixels": gym.spaces.Dict({
                 cam: gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8) for cam in CAMERAS
             }),
-            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float64),
+            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (state_dim(privileged_state),), np.float64),
         })
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
         self._select(task if task != "all" else "reach")
@@ -105,6 +107,9 @@ class FetchLanguageEnv(gym.Env):
             proprio = np.concatenate([obs[0:3], obs[9:11], obs[20:25]])
         else:
             proprio = obs
+        if self.privileged:
+            block = obs[3:6] if self.sim.has_object else np.zeros(3)
+            proprio = np.concatenate([proprio, block, self.sim.goal])
         return {"pixels": self._render(CAMERAS), "agent_pos": proprio.astype(np.float64)}
 
     def _render(self, cameras) -> dict[str, np.ndarray]:
