@@ -2,15 +2,15 @@
 
 LeRobot 0.6.1 stores `q01`…`q99` as the frame-count-weighted mean of per-episode quantiles
 (`compute_stats.aggregate_feature_stats`, huggingface/lerobot#4156): narrower than the data's own 1st/99th
-percentiles, and `q01 == q99` for a dimension that is constant within each episode (a goal position), which
-the QUANTILES normaliser then divides by 1e-8. Both policies normalise state and action by q01/q99, so they
+percentiles, and `q01 ≈ q99` (~1e-10 apart) for a dimension that is constant within each episode (a goal
+position), which then normalises to ~1e7 and beyond. Both policies normalise state and action by q01/q99, so they
 get the quantiles of all of the dataset's frames instead, as the authors compute them (`np.quantile`).
 
-The pass is exact: the numeric columns are read from the dataset's parquet files (no images), one feature
-at a time, N x D float32 in memory (1M frames x 32 dims: 128 MB). Its result is cached under the dataset's
-fingerprint: the data files' paths, sizes and mtimes and the features' names, dtypes and shapes. A v3 dataset
-rewrites or adds a parquet file whenever its frames change, so that changes the fingerprint; hashing the
-files' contents would cost as much as the pass it saves.
+The pass is exact: only the numeric columns are read from the dataset's parquet files, never an image (1M
+frames x 32 dims: 128 MB as float32, about 4x that while the quantiles are taken). Its result is cached under
+the dataset's fingerprint: the data files' paths, sizes and mtimes and the features' names, dtypes and shapes.
+A v3 dataset rewrites or adds a parquet file whenever its frames change, so that changes the fingerprint;
+hashing the files' contents would cost as much as the pass it saves.
 
     jepawam-stats --dataset.repo_id=lerobot/pusht [--dataset.root=DIR]   # rewrites meta/stats.json
 """
