@@ -27,8 +27,6 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .dataset_statistics import RANGE_LIMIT, beyond_range, normalise, read_frames, warn_if_out_of_range
 
-logger = logging.getLogger(__name__)
-
 
 @dataclass
 class FitReport:
@@ -134,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", type=Path, default=None, help="also write the report there")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    logging.basicConfig(format="%(levelname)s %(message)s")  # the range warning, not libraries' INFO lines
     report = fit_report(args.path, args.repo_id, args.root, args.heldout_every, args.max_frames, args.seed,
                         args.device)
     where = "episodes it was trained on" if report.heldout_in_training else "episodes held out of its training"
