@@ -48,7 +48,9 @@ def push_successes(net: torch.nn.Module, stats: dict, clamp: bool, episodes: int
     for i in range(episodes):
         obs, _ = env.reset(seed=1000 + i)
         for _ in range(env._max_episode_steps):
-            x = inputs(obs["agent_pos"][None], stats[OBS_STATE], clamp)
+            # float32, as the dataset stores it and LeRobot's env loop hands it over: push's target height is
+            # constant (q01 == q99, divided by 1e-8), so float64 rounding alone would move it by ~1.
+            x = inputs(obs["agent_pos"][None].astype(np.float32), stats[OBS_STATE], clamp)
             with torch.no_grad():
                 a = net(torch.tensor(x, dtype=torch.float32)).numpy()[0]
             q01, q99 = stats[ACTION]["q01"], stats[ACTION]["q99"]
