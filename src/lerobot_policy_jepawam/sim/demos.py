@@ -57,8 +57,8 @@ def record(episodes: dict[str, int], repo_id: str, root: Path, image_size: int =
         if not overwrite:
             raise FileExistsError(f"{root} exists; pass --overwrite to replace it or choose another --root")
         shutil.rmtree(root)
-    dataset = LeRobotDataset.create(repo_id, fps=25, features=dataset_features(image_size, video, privileged_state), root=root,
-                                    use_videos=video)
+    dataset = LeRobotDataset.create(repo_id, fps=25, features=dataset_features(image_size, video, privileged_state),
+                                    root=root, use_videos=video)
     rng = np.random.default_rng(seed)
     rates = {}
     for task, num_episodes in episodes.items():
