@@ -33,6 +33,7 @@ from .action_expert import FlowMatchingActionExpert
 from .camera_frames import camera_frames
 from .checkpoint_files import check_qwen_files, read_safetensors, save_atomically
 from .configuration_jepawam import JepaWamConfig
+from .dataset_statistics import use_global_statistics
 from .episode_noise import EpisodeNoise
 from .feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
 from .predictor import SharedPredictor, load_qwen, save_qwen_files
@@ -178,6 +179,8 @@ class JepaWamPolicy(RealTimeChunking, PreTrainedPolicy):
         config.validate_features()
         hold_process_group_until_exit()  # else a gloo run may hang on exit
         self.config = config
+        if dataset_meta is not None:  # lerobot-train builds the processors from `dataset_meta.stats` next
+            use_global_statistics(dataset_meta)
         # Decided once, for the device lerobot places the policy on (`config.device`).
         self.compute_dtype = compute_dtype(config, torch.device(config.device).type)
         self.model = JepaWamModel(config, from_checkpoint_dir, self.compute_dtype)

@@ -29,6 +29,7 @@ from torch import Tensor, nn
 
 from .checkpoint_files import read_safetensors
 from .configuration_pi05jepa import PI05JepaConfig
+from .dataset_statistics import use_global_statistics
 from .feature_cache import FeatureCache, frame_index, open_checked
 from .process_group_exit import hold_process_group_until_exit
 from .processor_pi05jepa import future_key
@@ -155,6 +156,8 @@ class PI05JepaPolicy(PI05Policy):
         config.validate_features()
         hold_process_group_until_exit()  # else a gloo run may hang on exit
         self.config = config
+        if dataset_meta is not None:  # lerobot-train builds the processors from `dataset_meta.stats` next
+            use_global_statistics(dataset_meta)
         self.init_rtc_processor()
         self.model = PI05JepaPytorch(config, rtc_processor=self.rtc_processor)
         if config.gradient_checkpointing:
