@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.processor import PolicyProcessorPipeline, ProcessorStepRegistry
+from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.processor.env_processor import LiberoProcessorStep
 from safetensors import safe_open
@@ -22,13 +22,8 @@ from lerobot_policy_jepawam.representation import encode_current, joint_target
 
 FIXTURE = Path(__file__).parent / "artifacts" / "release_tiny"
 TOL = dict(atol=1e-4, rtol=1e-4)
-# The fixture's state lies partly outside q01/q99, where the authors clamp the normalised proprio to [-1, 1]; the
-# default jepa_wam preprocessor gets that step (`jepa_wam_clamp_state`) beside this change, which the import reuses.
-try:
-    ProcessorStepRegistry.get("jepa_wam_clamp_state")
-    HAS_CLAMP = True
-except KeyError:
-    HAS_CLAMP = False
+# The fixture's state lies partly outside q01/q99, where the authors clamp the normalised proprio to [-1, 1], as the
+# default jepa_wam preprocessor does (`jepa_wam_clamp_state`), which the import reuses.
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +51,6 @@ def release(tmp_path_factory):
     return policy, post, batch, expected
 
 
-@pytest.mark.xfail(not HAS_CLAMP, reason="needs the jepa_wam_clamp_state preprocessor step", strict=True)
 def test_env_actions_match_their_pipeline(release):
     policy, post, batch, expected = release
     torch.testing.assert_close(batch["observation.state"][0], expected["normalized_state"], **TOL)
