@@ -18,7 +18,10 @@ import torch
 from conftest import CAMERAS, TASKS, tiny_overrides, write_dataset
 from test_statistics import assert_global_quantiles, saved_normaliser_stats
 
+from lerobot_policy_jepawam.feature_cache import encoder_fingerprint
+from lerobot_policy_jepawam.quickstart import PRETRAINED_ENCODER
 from lerobot_policy_jepawam.tiny import write_tiny_qwen, write_tiny_vjepa
+from lerobot_policy_jepawam.vjepa import build_encoder, load_pretrained
 
 BIN = Path(sys.executable).parent
 SUPPORT = Path(__file__).parent / "support"
@@ -230,9 +233,13 @@ def test_env_type_resolves_through_lerobot_parser_after_install(tmp_path):
 @pytest.mark.slow
 def test_quickstart_smoke_runs_end_to_end(tmp_path):
     out = tmp_path / "qs"
-    log = _run([str(BIN / "jepawam-quickstart"), "--smoke", f"--output_dir={out}"], tmp_path, timeout=900)
+    log = _run([str(BIN / "jepawam-quickstart"), "--smoke", "--encoder=pretrained", f"--output_dir={out}"], tmp_path,
+               timeout=900)
     results = json.loads((out / "results.json").read_text())
     assert set(results["success_pc"]["trained"]) == {"reach", "push", "pick_place"}
+    encoder = build_encoder("vit_tiny_96")
+    load_pretrained(encoder, str(PRETRAINED_ENCODER))
+    assert results["encoder"] == {"source": "pretrained", "sha256": encoder_fingerprint(encoder)}
     assert (out / "training_loss.png").stat().st_size > 0 and list(out.glob("rollout_*.mp4"))
     assert "untrained" in log
     for noise in ("Traceback", "OSError", "FutureWarning", "Adroit", "Map:", "Writing model shards"):

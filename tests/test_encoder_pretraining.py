@@ -5,6 +5,7 @@ import torch
 from conftest import CAMERAS, write_dataset
 
 from lerobot_policy_jepawam.encoder_pretraining import block_masks, main, visible_indices
+from lerobot_policy_jepawam.quickstart import PRETRAINED_ENCODER
 from lerobot_policy_jepawam.vjepa import build_encoder, load_checkpoint_file, load_pretrained
 
 
@@ -60,3 +61,12 @@ def test_pretraining_lowers_its_loss_writes_the_official_layout_and_resumes(tmp_
     load_pretrained(encoder, str(output))  # strict: every key of the preset, as --policy.vjepa_checkpoint loads it
     for name, tensor in encoder.state_dict().items():
         assert torch.equal(tensor, checkpoint["target_encoder"][name]), name
+
+
+def test_the_shipped_stand_in_is_a_finished_run_that_loads_strictly_into_the_quickstart_preset():
+    checkpoint = load_checkpoint_file(str(PRETRAINED_ENCODER))
+    settings = checkpoint["pretrain_config"]
+    assert settings["vjepa_preset"] == "vit_tiny_96" and checkpoint["epoch"] == settings["steps"]
+    assert checkpoint["losses"][-1] < 0.6 * checkpoint["losses"][0]
+    encoder = build_encoder("vit_tiny_96")
+    load_pretrained(encoder, str(PRETRAINED_ENCODER))  # strict: every key and shape of the preset

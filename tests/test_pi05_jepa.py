@@ -232,8 +232,9 @@ def test_inference_runs_neither_future_tokens_nor_head_nor_teacher():
     assert calls == ["head"] and len(policy._teacher) == 1
 
 
-def test_an_offset_longer_than_every_episode_is_warned_about(caplog):
-    episodes = SimpleNamespace(episodes={"length": [12, 20]})
+def test_an_offset_longer_than_every_episode_is_warned_about(caplog, tmp_path):
+    # A dataset's metadata without its data files: the policy keeps the stored statistics and says so.
+    episodes = SimpleNamespace(episodes={"length": [12, 20]}, root=tmp_path, features={}, stats={})
     with caplog.at_level(logging.WARNING):
         PI05JepaPolicy(jepa_config(future_offset=20), dataset_meta=episodes)
     assert "`future_offset` δ=20 is not shorter than any episode" in caplog.text

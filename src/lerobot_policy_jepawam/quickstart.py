@@ -31,6 +31,9 @@ BIN = Path(sys.executable).parent
 QWEN_DIR, VJEPA_FILE = "qwen", "vjepa2_1_tiny.pt"  # under <output_dir>/backbones
 # Training samples frames: a reach is ~3 steps and a push ~20, so reach needs many more demonstrations.
 DEMOS_PER_TASK = {"reach": 1200, "push": 100, "pick_place": 100}
+# The stand-in V-JEPA pretrained by `jepawam-pretrain-encoder` on the embedded tasks' frames (README says how).
+PRETRAINED_ENCODER = Path(__file__).parent / "assets" / "vjepa2_1_fetch_96.pt"
+ENCODERS = ("pretrained", "random")
 
 
 @dataclass
@@ -41,6 +44,8 @@ class Plan:
     batch_size: int = 32
     eval_episodes: int = 20  # per task
     seed: int = 1
+    encoder: str = "random"  # the stand-in V-JEPA: "pretrained" (shipped with the package) or "random"
+    transition_loss_weight: float = 0.5  # λ_wm; 0 is the paper's "V-JEPA only" row
 
 
 SMOKE = Plan(num_episodes="2", steps=3, batch_size=4, eval_episodes=2)
@@ -78,22 +83,39 @@ def _run(cmd: list[str], log: Path) -> str:
     return "".join(lines)
 
 
-def _policy_flags(backbones: Path) -> list[str]:
+def _policy_flags(backbones: Path, plan: Plan) -> list[str]:
     return ["--policy.type=jepa_wam", "--policy.preset=tiny", f"--policy.qwen_model={backbones / QWEN_DIR}",
             f"--policy.vjepa_checkpoint={backbones / VJEPA_FILE}", "--policy.device=cpu",
-            "--policy.push_to_hub=false"]
+            "--policy.push_to_hub=false", f"--policy.transition_loss_weight={plan.transition_loss_weight}"]
 
 
-def _write_untrained(out: Path, backbones: Path, data: Path, seed: int) -> Path:
+def _write_encoder(path: Path, plan: Plan) -> dict:
+    """The stand-in V-JEPA file, and what results.json records of it (its weights' fingerprint, as the cache's)."""
+    from .feature_cache import encoder_fingerprint
+    from .tiny import write_tiny_vjepa
+    from .vjepa import build_encoder, load_pretrained
+
+    if plan.encoder == "pretrained":
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(PRETRAINED_ENCODER, path)
+    else:
+        write_tiny_vjepa(path, preset="vit_tiny_96", seed=plan.seed)
+    encoder = build_encoder("vit_tiny_96")
+    load_pretrained(encoder, str(path))
+    return {"source": plan.encoder, "sha256": encoder_fingerprint(encoder)}
+
+
+def _write_untrained(out: Path, backbones: Path, data: Path, plan: Plan) -> Path:
     """The policy lerobot-train starts from (same config, same seed), saved as a checkpoint."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
     from lerobot.utils.random_utils import set_seed
 
     cfg = make_policy_config("jepa_wam", preset="tiny", qwen_model=str(backbones / QWEN_DIR),
-                             vjepa_checkpoint=str(backbones / VJEPA_FILE), device="cpu", push_to_hub=False)
+                             vjepa_checkpoint=str(backbones / VJEPA_FILE), device="cpu", push_to_hub=False,
+                             transition_loss_weight=plan.transition_loss_weight)
     meta = LeRobotDatasetMetadata(REPO_ID, root=data)
-    set_seed(seed)
+    set_seed(plan.seed)
     policy = make_policy(cfg, ds_meta=meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
     for part in (policy, pre, post):
@@ -145,14 +167,14 @@ def run(out: Path, plan: Plan) -> dict:
     from transformers.utils import logging as transformers_logging
 
     from .sim.fetch_env import TASKS
-    from .tiny import write_tiny_qwen, write_tiny_vjepa
+    from .tiny import write_tiny_qwen
 
     start = time.time()
     transformers_logging.disable_progress_bar()  # writing and loading the stand-in Qwen: a bar per file
     backbones = out / "backbones"
     write_tiny_qwen(backbones / QWEN_DIR, corpus=[instruction for _, instruction in TASKS.values()], hidden_size=128,
                     init_std=0.3)
-    write_tiny_vjepa(backbones / VJEPA_FILE, preset="vit_tiny_96", seed=plan.seed)
+    encoder = _write_encoder(backbones / VJEPA_FILE, plan)
 
     data = out / "data"
     demos = demos_per_task(plan)
@@ -162,17 +184,17 @@ def run(out: Path, plan: Plan) -> dict:
     features = out / "features"
     dataset_flags = [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={data}",
                      f"--dataset.video_backend={video_backend()}"]
-    _run([str(BIN / "jepawam-cache"), *_policy_flags(backbones), *dataset_flags, f"--cache_dir={features}",
+    _run([str(BIN / "jepawam-cache"), *_policy_flags(backbones, plan), *dataset_flags, f"--cache_dir={features}",
           "--batch_size=64", "--num_workers=1"], out / "cache.log")
 
     train_dir, log_freq = out / "train", max(1, min(25, plan.steps))
-    log = _run([str(BIN / "lerobot-train"), *_policy_flags(backbones), *dataset_flags,
+    log = _run([str(BIN / "lerobot-train"), *_policy_flags(backbones, plan), *dataset_flags,
                 f"--policy.feature_cache={features}", f"--steps={plan.steps}", f"--batch_size={plan.batch_size}",
                 f"--save_freq={plan.steps}", f"--log_freq={log_freq}", "--num_workers=1",
                 f"--seed={plan.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
     _plot_losses(log, log_freq, out / "training_loss.png")
     trained = train_dir / "checkpoints" / "last" / "pretrained_model"
-    untrained = _write_untrained(out / "untrained" / "pretrained_model", backbones, data, plan.seed)
+    untrained = _write_untrained(out / "untrained" / "pretrained_model", backbones, data, plan)
 
     results = {"untrained": _evaluate("untrained", untrained, out, plan),
                "trained": _evaluate("trained", trained, out, plan)}
@@ -180,7 +202,7 @@ def run(out: Path, plan: Plan) -> dict:
         videos = sorted((out / "eval_trained" / "videos").glob(f"{task}_*/*.mp4"))
         if videos:
             shutil.copy(videos[0], out / f"rollout_{task}.mp4")
-    summary = {"plan": asdict(plan), "demos_per_task": demos, "expert_success_with_dart_noise": expert,
+    summary = {"plan": asdict(plan), "encoder": encoder, "demos_per_task": demos, "expert_success_with_dart_noise": expert,
                "success_pc": results, "wall_minutes": round((time.time() - start) / 60, 1)}
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     print(f"\n{'task':<12}{'untrained':>11}{'trained':>9}   ({plan.eval_episodes} episodes each, seed {EVAL_SEED})")
@@ -201,6 +223,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     plan = SMOKE if args.smoke else Plan()
     plan = Plan(**{k: v if getattr(args, k) is None else getattr(args, k) for k, v in asdict(plan).items()})
+    if plan.encoder not in ENCODERS:
+        parser.error(f"--encoder {plan.encoder!r}: choose from {ENCODERS}")
     unknown = sorted(set(split_tasks(plan.tasks)) - set(TASK_NAMES))
     if unknown:
         parser.error(f"unknown --tasks {unknown}; choose from {TASK_NAMES}")
