@@ -11,7 +11,8 @@ from lerobot.configs.policies import PreTrainedConfig
 from transformers.models.qwen2.modeling_qwen2 import Qwen2DecoderLayer
 
 import lerobot_policy_jepawam.modeling_jepawam as modeling
-from lerobot_policy_jepawam.feature_cache import FeatureCache, _frame_batches, _plan, build, describe
+from lerobot_policy_jepawam.cache_command import cache_plan, frame_batches
+from lerobot_policy_jepawam.feature_cache import FeatureCache, build, describe
 from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy, camera_frames
 from lerobot_policy_jepawam.representation import encode_current, joint_target
 from lerobot_policy_jepawam.transition_head import IRepaHead, TransitionHead, spatial_normalise
@@ -69,7 +70,7 @@ def test_ablated_targets_are_image_path_encodings(make_config, kind):
 def test_vjepa_only_has_no_head_and_encodes_no_target(make_config, monkeypatch):
     config = make_config(transition_loss_weight=0.0)
     assert config.observation_delta_indices is None  # no future frame is decoded
-    assert _plan(config).contents == ("current",)  # `jepawam-cache` stores Z_t alone
+    assert cache_plan(config).contents == ("current",)  # `jepawam-cache` stores Z_t alone
     policy = _policy(make_config, transition_loss_weight=0.0)
     assert policy.model.transition_head is None
     monkeypatch.setattr(modeling, "transition_target", lambda *a, **k: pytest.fail("a target was encoded"))
@@ -181,12 +182,12 @@ def test_the_cache_holds_its_target_and_a_run_wanting_another_is_refused(backbon
     data = write_dataset(tmp_path / "data", episodes=2, length=10)
     config = _config(backbones, transition_target="future")
     policy, pre, meta = _setup(config, data)
-    plan = _plan(config)
+    plan = cache_plan(config)
     dataset = LeRobotDataset(REPO, root=data, return_uint8=True,
                              delta_timestamps={key: [0, config.future_offset / meta.fps] for key in CAMERAS})
     build(tmp_path / "cache", describe(plan.encoder, plan.camera_keys, config.future_offset, plan.contents, meta,
                                        transition_target=plan.transition_target),
-          plan.encoder, _frame_batches(dataset, pre, plan, batch_size=4, num_workers=0), shard_size=8,
+          plan.encoder, frame_batches(dataset, pre, plan, batch_size=4, num_workers=0), shard_size=8,
           show_progress=False)
     cache = FeatureCache(tmp_path / "cache")
     assert cache.meta["transition_target"] == "future"

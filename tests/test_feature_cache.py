@@ -13,9 +13,10 @@ from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
+from lerobot_policy_jepawam.cache_command import cache_plan, frame_batches
 from lerobot_policy_jepawam.camera_frames import camera_frames
 from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
-from lerobot_policy_jepawam.feature_cache import FeatureCache, _frame_batches, _plan, build, describe
+from lerobot_policy_jepawam.feature_cache import FeatureCache, build, describe
 from lerobot_policy_jepawam.representation import encode_current, joint_target
 
 REPO = "local/jepawam_toy"
@@ -42,7 +43,7 @@ def _build(cache_dir, policy, pre, meta, data, dtype="float16", shard_size=8, fr
     config = policy.config
     delta = {key: [0, config.future_offset / meta.fps] for key in config.camera_keys}
     dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta, return_uint8=True)
-    frames = frames or _frame_batches(dataset, pre, _plan(config), batch_size=4, num_workers=0)
+    frames = frames or frame_batches(dataset, pre, cache_plan(config), batch_size=4, num_workers=0)
     description = describe(policy.model.encoder, config.camera_keys, config.future_offset, ("current", "target"),
                            meta)
     return build(cache_dir, description, policy.model.encoder, frames, shard_size=shard_size, dtype=dtype,
@@ -128,7 +129,7 @@ def test_an_interrupted_build_resumes_without_redoing_finished_shards(backbones,
 
     delta = {key: [0, policy.config.future_offset / meta.fps] for key in policy.config.camera_keys}
     dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta, return_uint8=True)
-    frames = _frame_batches(dataset, pre, _plan(policy.config), batch_size=4, num_workers=0)
+    frames = frame_batches(dataset, pre, cache_plan(policy.config), batch_size=4, num_workers=0)
     calls = []
 
     def interrupted(lo, hi):
@@ -185,11 +186,11 @@ def test_pi05_jepa_reads_the_same_teacher_targets_from_the_cache(data, tmp_path)
                     vjepa_teacher_checkpoint=str(teacher), target_camera_keys=list(CAMERAS))
     live_cfg = jepa_config(**settings)
     pre, _ = make_pre_post_processors(live_cfg, dataset_stats=meta.stats)
-    plan = _plan(live_cfg)
+    plan = cache_plan(live_cfg)
     delta = {key: [0, 3 / meta.fps] for key in meta.features if key.startswith("observation.")}
     dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta)
     build(tmp_path / "cache", describe(plan.encoder, plan.camera_keys, 3, plan.contents, meta), plan.encoder,
-          _frame_batches(dataset, pre, plan, batch_size=4, num_workers=0), shard_size=8, show_progress=False)
+          frame_batches(dataset, pre, plan, batch_size=4, num_workers=0), shard_size=8, show_progress=False)
 
     live_batch = pre(torch.utils.data.default_collate([dataset[i] for i in (0, 9, 15)]))
     cached_cfg = jepa_config(**settings, feature_cache=str(tmp_path / "cache"))

@@ -202,7 +202,8 @@ def run(out: Path, plan: Plan) -> dict:
         videos = sorted((out / "eval_trained" / "videos").glob(f"{task}_*/*.mp4"))
         if videos:
             shutil.copy(videos[0], out / f"rollout_{task}.mp4")
-    summary = {"plan": asdict(plan), "encoder": encoder, "demos_per_task": demos, "expert_success_with_dart_noise": expert,
+    summary = {"plan": asdict(plan), "encoder": encoder, "demos_per_task": demos,
+               "expert_success_with_dart_noise": expert,
                "success_pc": results, "wall_minutes": round((time.time() - start) / 60, 1)}
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     print(f"\n{'task':<12}{'untrained':>11}{'trained':>9}   ({plan.eval_episodes} episodes each, seed {EVAL_SEED})")

@@ -1,0 +1,169 @@
+"""`jepawam-cache`: build the frozen-feature cache (`feature_cache.py`) that a training run will read.
+
+    jepawam-cache --policy.type=jepa_wam <the training run's --policy.* flags> --dataset.repo_id=... --cache_dir=DIR
+    jepawam-cache --policy.path=CHECKPOINT --dataset.repo_id=... --cache_dir=DIR
+
+The frames come through LeRobot's loader and delta-timestamp clamp and the policy's own preprocessor, and the
+encoder is the exact one the policy trains with, so the cached features are the ones training would compute.
+"""
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from .camera_frames import camera_frames
+from .feature_cache import CONTENTS, DTYPES, build, describe
+from .vjepa import VJEPAEncoder
+
+
+@dataclass
+class CachePlan:
+    """What to cache for one policy type, and where its preprocessed batch keeps the frames."""
+
+    encoder: VJEPAEncoder
+    camera_keys: list[str]
+    contents: tuple[str, ...]
+    frames: Callable[[dict], tuple[Tensor, Tensor | None]]
+    transition_target: str = "joint"
+
+
+def cache_plan(policy_cfg) -> CachePlan:
+    from .vjepa import build_encoder, load_pretrained
+
+    if policy_cfg.type == "pi05_jepa":  # only the ViT-g target; pi05 encodes its own images
+        from .processor_pi05jepa import future_key
+
+        cameras = policy_cfg.target_cameras
+        if not policy_cfg.vjepa_teacher_checkpoint:
+            raise ValueError("`--policy.vjepa_teacher_checkpoint` is unset: a random teacher is drawn anew by every "
+                             "policy, so targets cached from one could never be used")
+        encoder = build_encoder(policy_cfg.vjepa_teacher_preset)
+        load_pretrained(encoder, policy_cfg.vjepa_teacher_checkpoint, policy_cfg.vjepa_allow_pickle)
+        return CachePlan(encoder, cameras, ("target",), lambda batch: (
+            torch.stack([batch[c] for c in cameras], 1), torch.stack([batch[future_key(c)] for c in cameras], 1)))
+
+    contents = CONTENTS if policy_cfg.transition_loss_weight > 0 else ("current",)
+    return CachePlan(policy_encoder(policy_cfg), list(policy_cfg.camera_keys), contents,
+                 lambda batch: camera_frames(policy_cfg, batch), policy_cfg.transition_target)
+
+
+def policy_encoder(policy_cfg) -> VJEPAEncoder:
+    """The exact frozen encoder the policy trains with: from its checkpoint, or its configured V-JEPA file."""
+    from .vjepa import build_encoder, load_pretrained
+
+    encoder = build_encoder(policy_cfg.vjepa_preset)
+    if policy_cfg.pretrained_path:
+        from safetensors import safe_open
+
+        path = Path(policy_cfg.pretrained_path)
+        if path.is_dir():
+            model_file = path / "model.safetensors"
+        else:
+            from huggingface_hub import hf_hub_download
+
+            model_file = hf_hub_download(str(policy_cfg.pretrained_path), "model.safetensors")
+        prefix = "model.encoder."
+        with safe_open(str(model_file), framework="pt") as f:
+            state = {k[len(prefix):]: f.get_tensor(k) for k in f.keys() if k.startswith(prefix)}
+        encoder.load_state_dict(state, strict=True)
+    elif policy_cfg.vjepa_checkpoint:
+        load_pretrained(encoder, policy_cfg.vjepa_checkpoint, policy_cfg.vjepa_allow_pickle)
+    else:
+        raise ValueError("`--policy.vjepa_checkpoint` is unset: a random encoder is drawn anew by every policy, so "
+                         "features cached from one could never be used. Pass the V-JEPA checkpoint or `--policy.path`.")
+    return encoder
+
+
+def frame_batches(dataset, preprocessor, plan: CachePlan, batch_size: int, num_workers: int):
+    """frames(lo, hi) for `build`: LeRobot's loader and clamp, then the policy's own preprocessor."""
+    from torch.utils.data import DataLoader, Subset
+
+    def frames(lo: int, hi: int):
+        loader = DataLoader(Subset(dataset, range(lo, hi)), batch_size=batch_size, num_workers=num_workers)
+        for batch in loader:
+            for key in dataset.meta.camera_keys:
+                if batch[key].dtype == torch.uint8:  # as lerobot-train converts them
+                    batch[key] = batch[key].to(torch.float32) / 255.0
+            index = batch["index"].clone()
+            current, future = plan.frames(preprocessor(batch))
+            yield index, current, future
+
+    return frames
+
+
+def _parse_and_run():
+    from lerobot.configs import parser
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.configs.policies import PreTrainedConfig
+
+    @dataclass
+    class CacheConfig:
+        dataset: DatasetConfig
+        cache_dir: Path
+        policy: PreTrainedConfig | None = None
+        dtype: str = "float16"  # or bfloat16
+        shard_size: int = 1024  # frames per file
+        batch_size: int = 16
+        num_workers: int = 2
+        device: str | None = None  # default: the policy's device
+
+        def __post_init__(self):
+            policy_path = parser.get_path_arg("policy")
+            if policy_path:
+                overrides = parser.get_cli_overrides("policy") or []
+                self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=overrides)
+                self.policy.pretrained_path = Path(policy_path)
+            if self.policy is None or self.policy.type not in ("jepa_wam", "pi05_jepa"):
+                raise ValueError("pass `--policy.path=CHECKPOINT` or `--policy.type=jepa_wam|pi05_jepa` with the "
+                                 "flags the training run will use (cameras, V-JEPA preset and checkpoint, δ)")
+            if self.dtype not in DTYPES:
+                raise ValueError(f"`--dtype` must be one of {sorted(DTYPES)}, got {self.dtype!r}")
+
+        @classmethod
+        def __get_path_fields__(cls) -> list[str]:
+            return ["policy"]
+
+    @parser.wrap()
+    def cache(cfg: CacheConfig) -> None:
+        from lerobot.configs.types import FeatureType
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+        from lerobot.policies.factory import make_pre_post_processors
+        from lerobot.utils.feature_utils import dataset_to_policy_features
+        from lerobot.utils.utils import init_logging
+
+        init_logging()
+        policy_cfg = cfg.policy
+        meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
+        if not policy_cfg.input_features:
+            features = dataset_to_policy_features(meta.features)
+            policy_cfg.output_features = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
+            policy_cfg.input_features = {k: f for k, f in features.items() if k not in policy_cfg.output_features}
+        policy_cfg.validate_features()
+        # Every observation key gets frames t and t+δ, as training without a cache loads them.
+        delta = {key: [0, policy_cfg.future_offset / meta.fps]
+                 for key in meta.features if key.startswith("observation.")}
+        dataset = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision,
+                                 delta_timestamps=delta, video_backend=cfg.dataset.video_backend, return_uint8=True)
+        device = policy_cfg.device = cfg.device or policy_cfg.device or "cpu"
+        preprocessor, _ = make_pre_post_processors(
+            policy_cfg, pretrained_path=policy_cfg.pretrained_path, dataset_stats=meta.stats,
+            preprocessor_overrides={"device_processor": {"device": device}})
+        plan = cache_plan(policy_cfg)
+        description = describe(plan.encoder, plan.camera_keys, policy_cfg.future_offset, plan.contents, meta,
+                               transition_target=plan.transition_target)
+        frames = frame_batches(dataset, preprocessor, plan, cfg.batch_size, cfg.num_workers)
+        build(cfg.cache_dir, description, plan.encoder, frames, shard_size=cfg.shard_size, dtype=cfg.dtype,
+              device=device)
+        print(f"feature cache ready: {cfg.cache_dir}; train with --policy.feature_cache={cfg.cache_dir}")
+
+    cache()
+
+
+def main() -> None:
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
+    _parse_and_run()
