@@ -108,10 +108,11 @@ def test_range_warning_fires_on_lerobot_stats_and_not_on_ours(goal_data, caplog)
     frames = all_frames(goal_data)
     stored = load_stats(goal_data)
     ours = ds_stats.global_statistics(goal_data, LeRobotDatasetMetadata(REPO, root=goal_data).features)
+    caplog.clear()  # the reads above may log at DEBUG (filelock) when an earlier test left the root logger there
     with caplog.at_level(logging.WARNING):
         assert ds_stats.warn_if_out_of_range({k: ds_stats.beyond_range(x, ours.stats[k]) for k, x in frames.items()},
                                              "ours") == []
-        assert not caplog.records
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
         bad = ds_stats.warn_if_out_of_range({k: ds_stats.beyond_range(x, stored[k]) for k, x in frames.items()},
                                             "stored")
     assert OBS_STATE in bad and any("observation.state" in r.getMessage() for r in caplog.records)
