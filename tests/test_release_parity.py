@@ -1,15 +1,25 @@
 """The imported release acts as the authors' own code does (fixture: `artifacts/make_release_fixture.py`).
 
-Their `OpenVLA.predict_action` on one raw LIBERO-style observation, with their `_prepare_observation` and
-`_process_action`, against LeRobot's `LiberoProcessorStep` + our processors + `JepaWamPolicy` with the same noise,
-all fp32; and their V-JEPA image and two-frame paths and cosine head against ours on the same weights.
+Their evaluator's first chunk of a LIBERO episode (`_run_episode`: `_prepare_observation`, the real
+`OpenVLA.predict_action`, `_process_action`) against LeRobot's `LiberoProcessorStep` + our processors +
+`JepaWamPolicy` with the same noise, all fp32: from their raw observation, and from LeRobot's own LIBERO env
+(`--env.type=libero`) at the same simulator state. Their V-JEPA image and two-frame paths and cosine head against ours
+on the same weights. And `lerobot-eval` runs the imported release on LIBERO, offline.
 """
 
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
+from lerobot.envs.factory import make_env, make_env_pre_post_processors
+from lerobot.envs.utils import preprocess_observation
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.processor.env_processor import LiberoProcessorStep
@@ -19,6 +29,7 @@ from lerobot_policy_jepawam import processor_jepawam  # noqa: F401  (registers i
 from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy, camera_frames
 from lerobot_policy_jepawam.release_import import import_release
 from lerobot_policy_jepawam.representation import encode_current, joint_target
+from lerobot_policy_jepawam.vjepa import preprocess
 
 FIXTURE = Path(__file__).parent / "artifacts" / "release_tiny"
 TOL = dict(atol=1e-4, rtol=1e-4)
@@ -48,19 +59,71 @@ def release(tmp_path_factory):
                                               "quat": expected["robot0_eef_quat"][None].float()},
                                       "gripper": {"qpos": expected["robot0_gripper_qpos"][None].float()}}
     batch = pre(LiberoProcessorStep().observation(obs) | {"task": [task]})
-    return policy, post, batch, expected
+    return policy, post, batch, expected, out
+
+
+def _env_actions(policy, post, batch, noise):
+    chunk = policy.predict_action_chunk(batch, noise=noise)
+    return torch.stack([post(chunk[:, i])[0] for i in range(chunk.shape[1])])
 
 
 def test_env_actions_match_their_pipeline(release):
-    policy, post, batch, expected = release
+    policy, post, batch, expected, _ = release
     torch.testing.assert_close(batch["observation.state"][0], expected["normalized_state"], **TOL)
-    chunk = policy.predict_action_chunk(batch, noise=expected["noise"])
-    actions = torch.stack([post(chunk[:, i])[0] for i in range(chunk.shape[1])])
-    torch.testing.assert_close(actions, expected["env_actions"].float(), **TOL)
+    torch.testing.assert_close(_env_actions(policy, post, batch, expected["noise"]), expected["env_actions"].float(),
+                               **TOL)
+
+
+def _libero_env(image_size: int) -> tuple[LiberoEnvConfig, object, dict]:
+    with safe_open(FIXTURE / "expected.safetensors", "pt") as f:
+        where = f.metadata()
+    cfg = LiberoEnvConfig(task=where["suite"], task_ids=[int(where["task_id"])], observation_height=image_size,
+                          observation_width=image_size)
+    return cfg, make_env(cfg, n_envs=1)[where["suite"]][int(where["task_id"])], where
+
+
+def test_lerobot_libero_env_gives_their_observation_and_actions(release):
+    """One simulator state: LeRobot's env + env processor + ours against their `get_libero_env` + `_run_episode`."""
+    policy, post, _, expected, imported = release
+    cfg, env, where = _libero_env(expected["agentview_image"].shape[0])
+    assert where["init_state"] == "0"  # LeRobot's first episode of a task starts from the suite's initial state 0
+    raw, _ = env.reset(seed=[0])  # their `get_libero_env` seeds with 0
+    env.close()
+    assert np.array_equal(raw["pixels"]["image"][0], expected["agentview_image"].numpy())
+    assert np.array_equal(raw["pixels"]["image2"][0], expected["robot0_eye_in_hand_image"].numpy())
+    for key, value in (("eef", "pos"), ("eef", "quat"), ("gripper", "qpos")):
+        np.testing.assert_allclose(raw["robot_state"][key][value][0], expected[f"robot0_{key}_{value}"], atol=1e-12)
+
+    env_pre, _ = make_env_pre_post_processors(env_cfg=cfg, policy_cfg=policy.config)
+    pre = PolicyProcessorPipeline.from_pretrained(imported, "policy_preprocessor.json")
+    batch = pre(env_pre(preprocess_observation(raw) | {"task": [where["task"]]}))  # as lerobot-eval's rollout
+    images, _ = camera_frames(policy.config, batch)
+    torch.testing.assert_close(preprocess(images, policy.config.image_size)[0], expected["pixels"], **TOL)
+    torch.testing.assert_close(batch["observation.state"][0], expected["normalized_state"], **TOL)
+    torch.testing.assert_close(_env_actions(policy, post, batch, expected["noise"]), expected["env_actions"].float(),
+                               **TOL)
+
+
+@pytest.mark.slow
+def test_lerobot_eval_runs_the_imported_release_on_libero(release, tmp_path):
+    _, _, _, expected, imported = release
+    size = expected["agentview_image"].shape[0]
+    out = tmp_path / "eval"
+    cmd = [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={imported}", "--policy.device=cpu",
+           "--env.type=libero", "--env.task=libero_spatial", "--env.task_ids=[0]", f"--env.observation_height={size}",
+           f"--env.observation_width={size}", "--env.episode_length=30", "--eval.n_episodes=1",
+           "--eval.batch_size=1", f"--output_dir={out}"]
+    result = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                            env=os.environ | {"HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "2"})
+    assert result.returncode == 0, result.stderr[-5000:]
+    assert "macro file" not in result.stderr + result.stdout  # robosuite's notice is quieted
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    assert (out / "videos" / "libero_spatial_0" / "eval_episode_0.mp4").stat().st_size > 0
 
 
 def test_placeholder_states_match(release):
-    policy, _, batch, expected = release
+    policy, _, batch, expected, _ = release
     images, _ = camera_frames(policy.config, batch)
     with torch.no_grad():
         _, c_t, _ = policy.model.condition(encode_current(policy.model.encoder, images), batch["task"])
@@ -68,7 +131,7 @@ def test_placeholder_states_match(release):
 
 
 def test_vjepa_image_and_target_paths_and_cosine_head_match(release):
-    policy, _, batch, expected = release
+    policy, _, batch, expected, _ = release
     images, _ = camera_frames(policy.config, batch)
     with torch.no_grad():
         z_t = encode_current(policy.model.encoder, images)
@@ -77,3 +140,14 @@ def test_vjepa_image_and_target_paths_and_cosine_head_match(release):
     torch.testing.assert_close(z_t[0], expected["image_features"], **TOL)
     torch.testing.assert_close(target[0], expected["target_features"], **TOL)
     torch.testing.assert_close(cosine, expected["cosine_prediction"], **TOL)
+
+
+def test_plugin_adapts_lerobot_libero_only_once_lerobot_imports_it():
+    """Every CLI imports the plugin: it must not pay robosuite's import, yet LeRobot's env must find the repack's
+    initial states (without the adaptation: FileNotFoundError on `<task>.pruned_init`)."""
+    code = ("import sys, lerobot_policy_jepawam\n"
+            "assert 'robosuite' not in sys.modules and 'lerobot.envs.libero' not in sys.modules\n"
+            "import lerobot.envs.libero as libero\n"
+            "from lerobot_policy_jepawam.libero_offline import _suite_init_states\n"
+            "assert libero.get_task_init_states is _suite_init_states\n")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
