@@ -74,21 +74,22 @@ def observation(batch: dict) -> dict:
     return obs | {"task": batch["task"]}
 
 
-def write_dataset(root: Path, episodes: int = 2, length: int = 12) -> Path:
-    """A LeRobotDataset v3 of random frames with the tiny policy's features."""
+def write_dataset(root: Path, episodes: int = 2, length: int = 12, cameras=CAMERAS, image_size: int = IMAGE_SIZE,
+                  state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM, repo_id: str = "local/jepawam_toy") -> Path:
+    """A LeRobotDataset v3 of random frames, by default with the tiny policy's features."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    features = {cam: {"dtype": "image", "shape": (IMAGE_SIZE, IMAGE_SIZE, 3), "names": ["height", "width", "channels"]}
-                for cam in CAMERAS}
-    features["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": None}
-    features["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": None}
-    ds = LeRobotDataset.create("local/jepawam_toy", fps=10, features=features, root=root, use_videos=False)
+    features = {cam: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+                for cam in cameras}
+    features["observation.state"] = {"dtype": "float32", "shape": (state_dim,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (action_dim,), "names": None}
+    ds = LeRobotDataset.create(repo_id, fps=10, features=features, root=root, use_videos=False)
     rng = np.random.default_rng(0)
     for ep in range(episodes):
         for _ in range(length):
-            frame = {cam: rng.integers(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8) for cam in CAMERAS}
-            frame["observation.state"] = rng.standard_normal(STATE_DIM).astype(np.float32)
-            frame["action"] = rng.uniform(-1, 1, ACTION_DIM).astype(np.float32)
+            frame = {cam: rng.integers(0, 255, (image_size, image_size, 3), dtype=np.uint8) for cam in cameras}
+            frame["observation.state"] = rng.standard_normal(state_dim).astype(np.float32)
+            frame["action"] = rng.uniform(-1, 1, action_dim).astype(np.float32)
             ds.add_frame(frame | {"task": TASKS[ep % 2]})
         ds.save_episode()
     ds.finalize()

@@ -6,6 +6,10 @@ five groups, PEFT-wrapped Qwen with LoRA unmerged), spelled out below independen
 
 import json
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -13,10 +17,13 @@ import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
+from conftest import write_dataset
 from lerobot.utils.constants import OBS_STATE
 from peft import LoraConfig, get_peft_model
+from safetensors.torch import load_file
 from transformers import AutoConfig, AutoTokenizer, Qwen2Config, Qwen2ForCausalLM
 
+from lerobot_policy_jepawam import release_import
 from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy
 from lerobot_policy_jepawam.release_import import build_release_policy, import_release, main
 from lerobot_policy_jepawam.release_processor import ReleaseGripperStep
@@ -298,3 +305,49 @@ def test_base_vlm_must_hold_the_releases_frozen_projector(backbones, tmp_path):
     with pytest.raises(ValueError, match="projector differs"):
         import_release(checkpoint, tmp_path / "out2", "libero_goal_no_noops", base_vlm=base,
                        qwen_model=str(backbones.qwen), constants=TINY_CONSTANTS)
+
+
+def test_push_to_hub_uploads_the_whole_imported_directory(backbones, tmp_path, monkeypatch):
+    import huggingface_hub
+
+    calls = []
+
+    class Hub:
+        def create_repo(self, repo_id, exist_ok):
+            calls.append(("create", repo_id, exist_ok))
+
+        def upload_folder(self, repo_id, folder_path):
+            calls.append(("upload", repo_id, sorted(p.name for p in Path(folder_path).iterdir())))
+
+    monkeypatch.setattr(huggingface_hub, "HfApi", Hub)
+    monkeypatch.setattr(release_import, "RELEASE_CONSTANTS", release_import.RELEASE_CONSTANTS | TINY_CONSTANTS)
+    checkpoint, _ = write_release(tmp_path / "run", backbones)
+    main([f"--checkpoint={checkpoint}", f"--output_dir={tmp_path / 'out'}", "--unnorm_key=libero_spatial_no_noops",
+          f"--qwen_model={backbones.qwen}", "--preset=none", "--push_to_hub", "--repo_id=me/jepa_wam_spatial"])
+    assert calls[0] == ("create", "me/jepa_wam_spatial", True)
+    assert calls[1][:2] == ("upload", "me/jepa_wam_spatial")
+    assert {"config.json", "model.safetensors", "qwen", "policy_preprocessor.json",
+            "policy_postprocessor.json"} <= set(calls[1][2])
+
+
+@pytest.mark.slow
+def test_lerobot_train_fine_tunes_the_imported_policy(imported, tmp_path):
+    """`lerobot-train --policy.path=<imported>`: LoRA and the DiT train; V-JEPA, Qwen's base and the projector stay."""
+    data = write_dataset(tmp_path / "data", cameras=["observation.images.image", "observation.images.image2"],
+                         image_size=64, state_dim=8, action_dim=7, repo_id="local/libero_toy")
+    out = tmp_path / "train"
+    cmd = [str(Path(sys.executable).parent / "lerobot-train"), f"--policy.path={imported.dir}", "--policy.device=cpu",
+           "--policy.push_to_hub=false", "--policy.dtype=float32", "--dataset.repo_id=local/libero_toy",
+           f"--dataset.root={data}", "--batch_size=2", "--num_workers=0", "--steps=2", "--save_freq=2",
+           "--wandb.enable=false", f"--output_dir={out}"]
+    result = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                            env=os.environ | {"HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "2"})
+    assert result.returncode == 0, result.stderr[-5000:]
+    before = load_file(imported.dir / "model.safetensors")
+    after = load_file(out / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors")
+    assert before.keys() == after.keys()
+    assert after["train_step"] == before["train_step"] + 2
+    moved = {k for k in before if k.startswith("model.") and not torch.equal(before[k].float(), after[k].float())}
+    frozen = [k for k in moved if ".lora_" not in k and k.split(".")[1] not in ("transition_head", "action_expert")]
+    assert not frozen, f"frozen weights changed: {frozen}"
+    assert any(".lora_" in k for k in moved) and any(".action_expert." in k for k in moved)
