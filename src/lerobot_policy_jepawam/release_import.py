@@ -14,7 +14,6 @@ The directory then works as any checkpoint: `lerobot-eval --policy.path=DIR`, `l
 import argparse
 import json
 import logging
-import pickle
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -28,7 +27,7 @@ from transformers import AutoConfig, AutoTokenizer
 from .configuration_jepawam import PRESETS, JepaWamConfig
 from .processor_jepawam import make_jepa_wam_pre_post_processors
 from .release_processor import ReleaseGripperStep
-from .vjepa import VJEPA_PRESETS
+from .vjepa import VJEPA_PRESETS, load_checkpoint_file
 
 logger = logging.getLogger(__name__)
 
@@ -69,11 +68,7 @@ RUN_SETTINGS = {
 
 def load_release_groups(path: str | Path, allow_pickle: bool = False) -> dict[str, dict[str, Tensor]]:
     """`torch.load(path)["model"]`, tensors only unless `allow_pickle` (full unpickling runs arbitrary code)."""
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=not allow_pickle, mmap=True)
-    except pickle.UnpicklingError as err:
-        raise RuntimeError(f"{path} holds more than tensors and needs full unpickling, which can run arbitrary code: "
-                           "pass --allow_pickle only if you trust the file.") from err
+    checkpoint = load_checkpoint_file(str(path), allow_pickle, what="release checkpoint", opt_in="pass --allow_pickle")
     groups = checkpoint.get("model") if isinstance(checkpoint, dict) else None
     if not isinstance(groups, dict) or set(groups) != set(GROUPS):
         found = sorted(groups if isinstance(groups, dict) else checkpoint if isinstance(checkpoint, dict) else [])

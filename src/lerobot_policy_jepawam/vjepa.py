@@ -237,21 +237,21 @@ def clean_checkpoint(checkpoint: dict) -> tuple[dict[str, Tensor], str]:
     )
 
 
-def load_checkpoint_file(path: str, allow_pickle: bool = False) -> dict:
+def load_checkpoint_file(path: str, allow_pickle: bool = False, what: str = "V-JEPA checkpoint",
+                         opt_in: str = "set `vjepa_allow_pickle=true`") -> dict:
     """Load a `.pt` file or URL. Official checkpoints hold only tensors and plain containers, so
     `weights_only=True` reads them; full unpickling runs arbitrary code and needs an explicit opt-in."""
     try:
         if path.startswith(("http://", "https://")):
             return torch.hub.load_state_dict_from_url(path, map_location="cpu", weights_only=not allow_pickle)
         if not Path(path).is_file():
-            raise FileNotFoundError(f"V-JEPA checkpoint not found: {path}")
+            raise FileNotFoundError(f"{what} not found: {path}")
         return torch.load(path, map_location="cpu", weights_only=not allow_pickle, mmap=True)
     except pickle.UnpicklingError as err:
-        raise RuntimeError(f"the V-JEPA checkpoint {path!r} holds more than tensors and needs full unpickling, "
-                           "which can run arbitrary code: set `vjepa_allow_pickle=true` only if you trust "
-                           "the file.") from err
+        raise RuntimeError(f"the {what} {path!r} holds more than tensors and needs full unpickling, which can run "
+                           f"arbitrary code: {opt_in} only if you trust the file.") from err
     except (RuntimeError, EOFError) as err:
-        raise RuntimeError(f"could not read the V-JEPA checkpoint {path!r} (truncated or corrupted?): {err}. "
+        raise RuntimeError(f"could not read the {what} {path!r} (truncated or corrupted?): {err}. "
                            "Download it again.") from err
 
 
