@@ -86,13 +86,15 @@ def fit_report(policy_path: Path, repo_id: str, root: Path | None = None, heldou
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
+    from .sim.demos import video_backend
+
     policy_path = Path(policy_path)
     config = PreTrainedConfig.from_pretrained(policy_path)
     config.device = device
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(policy_path),
                                                preprocessor_overrides={"device_processor": {"device": device}})
     stats = checkpoint_stats(preprocessor)
-    dataset = LeRobotDataset(repo_id, root=root)
+    dataset = LeRobotDataset(repo_id, root=root, video_backend=video_backend())
     meta = dataset.meta
     frames = read_frames(meta.root, meta.features, [OBS_STATE, ACTION])
     state, action = (normalise(frames[k], stats[k]) for k in (OBS_STATE, ACTION))
