@@ -4,7 +4,8 @@
     -> lerobot-eval
 
 on the embedded Fetch language tasks, and the same evaluation of the same policy before training, on the
-same seeds. No hub, no GPU: the backbones are tiny random stand-ins written in the official formats
+same seeds. No hub, no GPU: the backbones are tiny stand-ins in the official formats, a V-JEPA pretrained on the
+embedded tasks' frames (shipped; `--encoder=random` for a random one) and a random Qwen
 (`lerobot_policy_jepawam.tiny`), V-JEPA frozen, Qwen trained fully (`--policy.preset=tiny`).
 
 Writes to --output_dir: results.json (per-task success, trained vs untrained), training_loss.png (action
