@@ -6,9 +6,6 @@ five groups, PEFT-wrapped Qwen with LoRA unmerged), spelled out below independen
 
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -18,6 +15,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from conftest import write_dataset
+from test_cli import BIN, _run
 from lerobot.utils.constants import OBS_STATE
 from peft import LoraConfig, get_peft_model
 from safetensors.torch import load_file
@@ -336,13 +334,10 @@ def test_lerobot_train_fine_tunes_the_imported_policy(imported, tmp_path):
     data = write_dataset(tmp_path / "data", cameras=["observation.images.image", "observation.images.image2"],
                          image_size=64, state_dim=8, action_dim=7, repo_id="local/libero_toy")
     out = tmp_path / "train"
-    cmd = [str(Path(sys.executable).parent / "lerobot-train"), f"--policy.path={imported.dir}", "--policy.device=cpu",
-           "--policy.push_to_hub=false", "--policy.dtype=float32", "--dataset.repo_id=local/libero_toy",
-           f"--dataset.root={data}", "--batch_size=2", "--num_workers=0", "--steps=2", "--save_freq=2",
-           "--wandb.enable=false", f"--output_dir={out}"]
-    result = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600,
-                            env=os.environ | {"HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "2"})
-    assert result.returncode == 0, result.stderr[-5000:]
+    _run([str(BIN / "lerobot-train"), f"--policy.path={imported.dir}", "--policy.device=cpu",
+          "--policy.push_to_hub=false", "--policy.dtype=float32", "--dataset.repo_id=local/libero_toy",
+          f"--dataset.root={data}", "--batch_size=2", "--num_workers=0", "--steps=2", "--save_freq=2",
+          "--wandb.enable=false", f"--output_dir={out}"], tmp_path)
     before = load_file(imported.dir / "model.safetensors")
     after = load_file(out / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors")
     assert before.keys() == after.keys()

@@ -8,8 +8,6 @@ on the same weights. And `lerobot-eval` runs the imported release on LIBERO, off
 """
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -24,6 +22,7 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.processor.env_processor import LiberoProcessorStep
 from safetensors import safe_open
+from test_cli import BIN, _run
 
 from lerobot_policy_jepawam import processor_jepawam  # noqa: F401  (registers its steps)
 from lerobot_policy_jepawam.modeling_jepawam import JepaWamPolicy, camera_frames
@@ -109,14 +108,11 @@ def test_lerobot_eval_runs_the_imported_release_on_libero(release, tmp_path):
     _, _, _, expected, imported = release
     size = expected["agentview_image"].shape[0]
     out = tmp_path / "eval"
-    cmd = [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={imported}", "--policy.device=cpu",
-           "--env.type=libero", "--env.task=libero_spatial", "--env.task_ids=[0]", f"--env.observation_height={size}",
-           f"--env.observation_width={size}", "--env.episode_length=30", "--eval.n_episodes=1",
-           "--eval.batch_size=1", f"--output_dir={out}"]
-    result = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600,
-                            env=os.environ | {"HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "2"})
-    assert result.returncode == 0, result.stderr[-5000:]
-    assert "macro file" not in result.stderr + result.stdout  # robosuite's notice is quieted
+    log = _run([str(BIN / "lerobot-eval"), f"--policy.path={imported}", "--policy.device=cpu", "--env.type=libero",
+                "--env.task=libero_spatial", "--env.task_ids=[0]", f"--env.observation_height={size}",
+                f"--env.observation_width={size}", "--env.episode_length=30", "--eval.n_episodes=1",
+                "--eval.batch_size=1", f"--output_dir={out}"], tmp_path)
+    assert "macro file" not in log  # robosuite's notice is quieted
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
     assert (out / "videos" / "libero_spatial_0" / "eval_episode_0.mp4").stat().st_size > 0
@@ -142,7 +138,7 @@ def test_vjepa_image_and_target_paths_and_cosine_head_match(release):
     torch.testing.assert_close(cosine, expected["cosine_prediction"], **TOL)
 
 
-def test_plugin_adapts_lerobot_libero_only_once_lerobot_imports_it():
+def test_plugin_adapts_lerobot_libero_only_once_lerobot_imports_it(tmp_path):
     """Every CLI imports the plugin: it must not pay robosuite's import, yet LeRobot's env must find the repack's
     initial states (without the adaptation: FileNotFoundError on `<task>.pruned_init`)."""
     code = ("import sys, lerobot_policy_jepawam\n"
@@ -150,4 +146,4 @@ def test_plugin_adapts_lerobot_libero_only_once_lerobot_imports_it():
             "import lerobot.envs.libero as libero\n"
             "from lerobot_policy_jepawam.libero_offline import _suite_init_states\n"
             "assert libero.get_task_init_states is _suite_init_states\n")
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
+    _run([sys.executable, "-c", code], tmp_path)
