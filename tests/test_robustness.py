@@ -66,11 +66,16 @@ def test_camera_moves_the_rendered_camera_pose():
 
 def test_robot_starts_the_gripper_displaced_without_touching_the_block():
     env, plain, _ = _reset()
-    block = env.privileged_state()["object"]
+    block, plain_mocap = env.privileged_state()["object"], env.sim.data.mocap_pos.copy()
     env, moved, _ = _reset(perturbation="robot", perturbation_level=3)
     shift = np.linalg.norm(moved["agent_pos"][:2] - plain["agent_pos"][:2])
     assert 0.04 < shift < 0.1 and moved["agent_pos"][2] > plain["agent_pos"][2]
     assert np.allclose(env.privileged_state()["object"], block, atol=1e-3)
+    # Frame 0 without the mocap's guide lines, as unperturbed: only the displaced gripper tells them apart.
+    assert np.array_equal(env.sim.data.mocap_pos, plain_mocap)
+    gripper = moved["agent_pos"][:3].copy()
+    env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+    assert np.linalg.norm(env.sim.data.mocap_pos[0] - gripper) < 0.03  # the first step snaps it onto the gripper
 
 
 def test_language_gives_held_out_paraphrases_never_seen_in_demonstrations():

@@ -238,6 +238,9 @@ def _displace_gripper(sim, rng, level: int) -> None:
         for _ in range(10):
             mujoco.mj_step(sim.model, sim.data, nstep=sim.n_substeps)
     sim.data.qvel[:] = 0.0
+    # An unperturbed reset leaves the mocap, and its green guide lines, at the XML origin out of view; the first
+    # step snaps it back onto the gripper, so frame 0 shows no lines either way.
+    sim.data.mocap_pos[0] = sim.model.body_pos[sim.model.body_mocapid.tolist().index(0)]
     mujoco.mj_forward(sim.model, sim.data)
 
 
