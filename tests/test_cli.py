@@ -232,11 +232,16 @@ def test_env_type_resolves_through_lerobot_parser_after_install(tmp_path):
 
 @pytest.mark.slow
 def test_quickstart_smoke_runs_end_to_end(tmp_path):
-    out = tmp_path / "qs"
-    log = _run([str(BIN / "jepawam-quickstart"), "--smoke", "--encoder=pretrained", f"--output_dir={out}"], tmp_path,
-               timeout=900)
+    """With an ablation row's flag, which has to reach the cache (it holds that target), lerobot-train and the
+    untrained twin alike."""
+    out, row = tmp_path / "qs", "--policy.transition_target=future"
+    log = _run([str(BIN / "jepawam-quickstart"), "--smoke", "--encoder=pretrained", row, f"--output_dir={out}"],
+               tmp_path, timeout=900)
     results = json.loads((out / "results.json").read_text())
     assert set(results["success_pc"]["trained"]) == {"reach", "push", "pick_place"}
+    assert results["plan"]["policy_flags"] == [row]
+    for checkpoint in (out / "train" / "checkpoints" / "last", out / "untrained"):
+        assert json.loads((checkpoint / "pretrained_model" / "config.json").read_text())["transition_target"] == "future"
     encoder = build_encoder("vit_tiny_96")
     load_pretrained(encoder, str(PRETRAINED_ENCODER))
     assert results["encoder"] == {"source": "pretrained", "sha256": encoder_fingerprint(encoder)}
@@ -264,6 +269,17 @@ def test_quickstart_terminal_shows_progress_and_errors_not_library_noise(tmp_pat
     failing = [sys.executable, "-c", "import sys; print('last words'); sys.exit(3)"]
     with pytest.raises(SystemExit, match="(?s)command failed \\(3\\).*last words"):
         _run(failing, tmp_path / "failing.log")
+
+
+def test_quickstart_refuses_policy_flags_it_cannot_pass_before_any_work():
+    from lerobot_policy_jepawam.quickstart import check_policy_flags
+
+    assert check_policy_flags(["--policy.transition_loss_weight=0", "--policy.action_conditioning=full_hidden"]) is None
+    refused = {"--steps=3": "--policy.<field>=<value>", "--policy.device=cuda": "set by the quickstart itself",
+               "--policy.lambda_wm=0": "no such field", "--policy.transition_target=both": "must be one of",
+               "--policy.chunk_size=x": "invalid literal"}
+    for flag, reason in refused.items():
+        assert reason in check_policy_flags([flag]), flag
 
 
 def test_quickstart_demo_counts_follow_its_tasks():

@@ -47,7 +47,9 @@ class Plan:
     seed: int = 1
     # The stand-in V-JEPA: "pretrained" (shipped with the package; reach 74 % against 42 % with "random") or "random".
     encoder: str = "pretrained"
-    transition_loss_weight: float = 0.5  # λ_wm; 0 is the paper's "V-JEPA only" row
+    # More `--policy.*` flags for jepawam-cache and lerobot-train, e.g. an ablation row's
+    # (--policy.transition_loss_weight=0 is the paper's "V-JEPA only").
+    policy_flags: tuple[str, ...] = ()
 
 
 SMOKE = Plan(num_episodes="2", steps=3, batch_size=4, eval_episodes=2)
@@ -85,10 +87,38 @@ def _run(cmd: list[str], log: Path) -> str:
     return "".join(lines)
 
 
+# The policy flags the quickstart sets itself; any other `--policy.<field>` passes through.
+OWN_FLAGS = ("type", "preset", "qwen_model", "vjepa_checkpoint", "device", "push_to_hub", "feature_cache")
+
+
 def _policy_flags(backbones: Path, plan: Plan) -> list[str]:
     return ["--policy.type=jepa_wam", "--policy.preset=tiny", f"--policy.qwen_model={backbones / QWEN_DIR}",
             f"--policy.vjepa_checkpoint={backbones / VJEPA_FILE}", "--policy.device=cpu",
-            "--policy.push_to_hub=false", f"--policy.transition_loss_weight={plan.transition_loss_weight}"]
+            "--policy.push_to_hub=false", *plan.policy_flags]
+
+
+def check_policy_flags(flags: list[str]) -> str | None:
+    """Why these pass-through flags cannot configure a jepa_wam policy, or None: checked before the demos run."""
+    import dataclasses
+
+    import draccus
+
+    from .configuration_jepawam import JepaWamConfig
+
+    fields = {field.name for field in dataclasses.fields(JepaWamConfig)}
+    for flag in flags:
+        name = flag.removeprefix("--policy.").split("=", 1)[0].split(".", 1)[0]
+        if not flag.startswith("--policy.") or "=" not in flag:
+            return f"unrecognised argument {flag!r}; the quickstart passes on only --policy.<field>=<value>"
+        if name in OWN_FLAGS:
+            return f"--policy.{name} is set by the quickstart itself"
+        if name not in fields:
+            return f"--policy.{name}: jepa_wam has no such field"
+    try:
+        draccus.parse(JepaWamConfig, args=["--preset=tiny", *("--" + f.removeprefix("--policy.") for f in flags)])
+    except Exception as err:  # the value's own message is the cause draccus wraps
+        return f"{' '.join(flags)}: {err.__cause__ or err}"
+    return None
 
 
 def _write_encoder(path: Path, plan: Plan) -> dict:
@@ -107,15 +137,14 @@ def _write_encoder(path: Path, plan: Plan) -> dict:
     return {"source": plan.encoder, "sha256": encoder_fingerprint(encoder)}
 
 
-def _write_untrained(out: Path, backbones: Path, data: Path, plan: Plan) -> Path:
-    """The policy lerobot-train starts from (same config, same seed), saved as a checkpoint."""
+def _write_untrained(out: Path, trained: Path, data: Path, plan: Plan) -> Path:
+    """The policy lerobot-train started from (the config it saved, the same seed), saved as a checkpoint."""
+    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
     from lerobot.utils.random_utils import set_seed
 
-    cfg = make_policy_config("jepa_wam", preset="tiny", qwen_model=str(backbones / QWEN_DIR),
-                             vjepa_checkpoint=str(backbones / VJEPA_FILE), device="cpu", push_to_hub=False,
-                             transition_loss_weight=plan.transition_loss_weight)
+    cfg = PreTrainedConfig.from_pretrained(trained)
     meta = LeRobotDatasetMetadata(REPO_ID, root=data)
     set_seed(plan.seed)
     policy = make_policy(cfg, ds_meta=meta)
@@ -196,7 +225,7 @@ def run(out: Path, plan: Plan) -> dict:
                 f"--seed={plan.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
     _plot_losses(log, log_freq, out / "training_loss.png")
     trained = train_dir / "checkpoints" / "last" / "pretrained_model"
-    untrained = _write_untrained(out / "untrained" / "pretrained_model", backbones, data, plan)
+    untrained = _write_untrained(out / "untrained" / "pretrained_model", trained, data, plan)
 
     results = {"untrained": _evaluate("untrained", untrained, out, plan),
                "trained": _evaluate("trained", trained, out, plan)}
@@ -216,16 +245,21 @@ def run(out: Path, plan: Plan) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="Any other --policy.<field>=<value> goes to jepawam-cache and lerobot-train.")
     parser.add_argument("--output_dir", type=Path, default=Path("outputs/quickstart"))
     parser.add_argument("--smoke", action="store_true", help="2 demos per task, 3 steps, 2 eval episodes (CI)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --output_dir")
-    for name, default in asdict(Plan()).items():
+    options = {k: v for k, v in asdict(Plan()).items() if k != "policy_flags"}
+    for name, default in options.items():
         shown = DEMOS_PER_TASK if name == "num_episodes" else default
         parser.add_argument(f"--{name}", type=type(default), default=None, help=f"default {shown}")
-    args = parser.parse_args(argv)
+    args, policy_flags = parser.parse_known_args(argv)
+    if problem := check_policy_flags(policy_flags):
+        parser.error(problem)
     plan = SMOKE if args.smoke else Plan()
-    plan = Plan(**{k: v if getattr(args, k) is None else getattr(args, k) for k, v in asdict(plan).items()})
+    plan = Plan(**{k: getattr(plan, k) if getattr(args, k) is None else getattr(args, k) for k in options},
+                policy_flags=tuple(policy_flags))
     if plan.encoder not in ENCODERS:
         parser.error(f"--encoder {plan.encoder!r}: choose from {ENCODERS}")
     unknown = sorted(set(split_tasks(plan.tasks)) - set(TASK_NAMES))
