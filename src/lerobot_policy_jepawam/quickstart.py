@@ -116,7 +116,7 @@ def check_policy_flags(flags: list[str]) -> str | None:
             return f"--policy.{name}: jepa_wam has no such field"
     try:
         draccus.parse(JepaWamConfig, args=["--preset=tiny", *("--" + f.removeprefix("--policy.") for f in flags)])
-    except Exception as err:  # the value's own message is the cause draccus wraps
+    except draccus.utils.ParsingError as err:  # the value's own message is the cause draccus wraps
         return f"{' '.join(flags)}: {err.__cause__ or err}"
     return None
 
