@@ -231,16 +231,17 @@ def _displace_gripper(sim, rng, level: int) -> None:
     settle after each move as Fetch's own setup does."""
     radius, heading = _band(rng, ROBOT_BAND, level, signed=False), rng.uniform(0, 2 * np.pi)
     lift = rng.uniform(0.25, 0.5) * ROBOT_BAND[level - 1]
-    sim._utils.reset_mocap2body_xpos(sim.model, sim.data)  # the reset leaves the mocap at its XML position
+    at_reset = sim.data.mocap_pos[0].copy()  # the reset leaves the mocap at its XML position
+    sim._utils.reset_mocap2body_xpos(sim.model, sim.data)
     start = sim.data.mocap_pos[0].copy()
     for target in (start + [0, 0, lift], start + [radius * np.cos(heading), radius * np.sin(heading), lift]):
         sim._utils.set_mocap_pos(sim.model, sim.data, "robot0:mocap", target)
         for _ in range(10):
             mujoco.mj_step(sim.model, sim.data, nstep=sim.n_substeps)
     sim.data.qvel[:] = 0.0
-    # An unperturbed reset leaves the mocap, and its green guide lines, at the XML origin out of view; the first
-    # step snaps it back onto the gripper, so frame 0 shows no lines either way.
-    sim.data.mocap_pos[0] = sim.model.body_pos[sim.model.body_mocapid.tolist().index(0)]
+    # There, out of view, an unperturbed frame 0 has the mocap's green guide lines; the first step snaps it onto
+    # the gripper, so frame 0 shows no lines either way.
+    sim.data.mocap_pos[0] = at_reset
     mujoco.mj_forward(sim.model, sim.data)
 
 
