@@ -128,6 +128,28 @@ def test_padded_action_steps_do_not_count(make_config, monkeypatch):
     assert _losses(policy, batch)["action_loss"] == pytest.approx(expected, rel=1e-5)
 
 
+@pytest.mark.parametrize("conditioning", ["placeholders", "full_hidden"])
+def test_several_flow_draws_per_sample_are_the_sample_repeated(make_config, conditioning):
+    """k draws of (t, eps) per sample: the loss of the batch with each sample repeated k times, one draw each,
+    Qwen run once; padded steps and the `full_hidden` key mask repeat with their sample."""
+    policy = _policy(make_config, flow_samples_per_condition=3, action_conditioning=conditioning).eval()
+    expert = policy.model.action_expert
+    batch = make_batch()
+    batch["action_is_pad"][0, 2:] = True
+    with torch.no_grad():
+        _, context, mask = policy.model.condition(torch.randn(2, 8, policy.model.encoder.embed_dim), batch["task"])
+    args = (context, batch[OBS_STATE][:, 0], batch[ACTION], batch["action_is_pad"], mask)
+    def loss(*inputs):
+        torch.manual_seed(5)
+        with torch.no_grad():
+            return expert.loss(*inputs).item()
+
+    drawn = loss(*args)
+    expert.samples_per_condition = 1
+    assert drawn == pytest.approx(loss(*(None if x is None else x.repeat_interleave(3, 0) for x in args)), rel=1e-6)
+    assert loss(*args) != pytest.approx(drawn, rel=1e-3)  # and not one draw per sample
+
+
 def test_deployment_runs_neither_target_nor_transition_head(make_config, monkeypatch):
     import lerobot_policy_jepawam.modeling_jepawam as modeling
 

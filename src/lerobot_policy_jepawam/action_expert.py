@@ -37,6 +37,7 @@ class FlowMatchingActionExpert(nn.Module):
         self.num_buckets = config.num_timestep_buckets
         self.num_inference_steps = config.num_inference_steps
         self.time_scale = config.flow_time_scale
+        self.samples_per_condition = config.flow_samples_per_condition
         self.beta = (config.flow_beta_alpha, config.flow_beta_beta)
 
         self.model = DiT(
@@ -75,8 +76,13 @@ class FlowMatchingActionExpert(nn.Module):
 
     def loss(self, context: Tensor, state: Tensor, actions: Tensor, action_is_pad: Tensor | None,
              context_mask: Tensor | None = None) -> Tensor:
-        """L_act: MSE to the velocity a - eps (or to a under x-prediction), over unpadded chunk steps.
-        `context_mask` (B, S): the context positions cross-attention may read (`full_hidden`); None: all."""
+        """L_act: MSE to the velocity a - eps (or to a under x-prediction), over unpadded chunk steps, averaged over
+        `flow_samples_per_condition` draws of (t, eps) per sample. `context_mask` (B, S): the context positions
+        cross-attention may read (`full_hidden`); None: all."""
+        if (k := self.samples_per_condition) > 1:  # Qwen ran once per sample; only the small DiT runs k times
+            context, state, actions = (x.repeat_interleave(k, 0) for x in (context, state, actions))
+            action_is_pad, context_mask = (None if x is None else x.repeat_interleave(k, 0)
+                                           for x in (action_is_pad, context_mask))
         noise = torch.randn_like(actions)
         t = self.sample_time(actions.shape[0], actions.device).to(actions.dtype)
         noisy = (1 - t[:, None, None]) * noise + t[:, None, None] * actions

@@ -146,6 +146,9 @@ class JepaWamConfig(PreTrainedConfig):
     flow_time_scale: float = 0.999
     num_timestep_buckets: int = 1000
     num_inference_steps: int = 4
+    # Flow-matching draws of (t, eps) per sample and step: the authors' JEPA-WAM takes 1; StarVLA's QwenGR00T
+    # repeats 8 (`repeated_diffusion_steps`), cheap where the DiT is small beside the predictor that runs once.
+    flow_samples_per_condition: int = 1
 
     # A `jepawam-cache` directory of Z_t and targets for the training dataset; unset encodes on the fly.
     # Training only: deployment always encodes the live camera frames.
@@ -193,6 +196,8 @@ class JepaWamConfig(PreTrainedConfig):
             raise ValueError(
                 f"`n_action_steps` ({self.n_action_steps}) must be between 1 and `chunk_size` ({self.chunk_size})"
             )
+        if self.flow_samples_per_condition < 1:
+            raise ValueError(f"`flow_samples_per_condition` must be at least 1, got {self.flow_samples_per_condition}")
         if self.future_offset < 1:
             raise ValueError(f"`future_offset` (δ) must be a positive number of frames, got {self.future_offset}")
         if not self.camera_keys:
