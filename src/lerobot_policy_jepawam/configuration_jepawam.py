@@ -54,6 +54,9 @@ PRESETS: dict[str, dict] = {
         "chunk_size": 8,
         "n_action_steps": 2,  # re-plan every 2 steps: a reach is over in ~3, so feedback beats open loop
         "future_offset": 8,
+        # The DiT is ~5 % of a step here: 8 draws per sample cost ~20 % more time and fit the chunks better (push on
+        # privileged state 28 / 30 against 23 / 30 with 1, the MLP's 28 / 30; README, quickstart).
+        "flow_samples_per_condition": 8,
         "dtype": "float32",
         "optimizer_lr": 1e-3,
         "scheduler_warmup_steps": 100,
