@@ -25,6 +25,7 @@ from lerobot.utils.constants import OBS_STATE
 from PIL import Image
 
 from lerobot_policy_jepawam.dataset_statistics import data_files, read_frames
+from lerobot_policy_jepawam.feature_cache import FeatureCache
 from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, STATE_DIM
 
 BLOCK = slice(STATE_DIM, STATE_DIM + 2)  # the privileged state's block xy; the gripper's xy is the state's first two
@@ -46,10 +47,9 @@ class Probe(torch.nn.Module):
         return self.head(pooled.flatten(1))
 
 
-def cached_tokens(directory: Path) -> np.ndarray:
-    shards = sorted((directory / "current").glob("*.npy"))
-    z = np.concatenate([np.load(s, mmap_mode="r").astype(np.float32) for s in shards])
-    return z.reshape(len(z), -1, z.shape[-1])  # (frames, views * patches, D)
+def cached_tokens(directory: Path, index: np.ndarray) -> np.ndarray:
+    """Z_t of both views, (frames, views * patches, D), of the dataset's frames `index`."""
+    return FeatureCache(directory).lookup("current", torch.from_numpy(index), torch.device("cpu")).numpy()
 
 
 def pixel_patches(root: Path, patch: int = 8) -> np.ndarray:
@@ -96,8 +96,6 @@ def main() -> None:
     torch.set_num_threads(1)
     meta = LeRobotDatasetMetadata("local/jepawam_fetch", root=args.root)
     frames = read_frames(args.root, meta.features, [OBS_STATE, "episode_index", "index"])
-    if not (frames["index"][:, 0] == np.arange(meta.total_frames)).all():
-        raise SystemExit(f"{args.root}: frames are not stored in index order, as the cache's shards are")
     state = frames[OBS_STATE]
     if state.shape[1] < BLOCK.stop:
         raise SystemExit(f"{args.root}: the state has no block position; record it with --env.privileged_state")
@@ -107,7 +105,8 @@ def main() -> None:
                 for i in (0, 2)]
     print(f"{meta.total_frames} frames, {test.sum()} held out; predicting the mean: block xy {baseline[0]:.1f} cm, "
           f"block - gripper xy {baseline[1]:.1f} cm")
-    inputs = [(str(d), lambda d=d: cached_tokens(d)) for d in args.features]
+    index = frames["index"][:, 0].astype(np.int64)  # file order, as the pixels are read
+    inputs = [(str(d), lambda d=d: cached_tokens(d, index)) for d in args.features]
     inputs += [("8x8-pixel patches", lambda: pixel_patches(args.root))] if args.pixels else []
     for name, load in inputs:
         block, offset = probe(load(), targets, test, args.steps, args.seed)

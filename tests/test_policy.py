@@ -139,6 +139,7 @@ def test_several_flow_draws_per_sample_are_the_sample_repeated(make_config, cond
     with torch.no_grad():
         _, context, mask = policy.model.condition(torch.randn(2, 8, policy.model.encoder.embed_dim), batch["task"])
     args = (context, batch[OBS_STATE][:, 0], batch[ACTION], batch["action_is_pad"], mask)
+
     def loss(*inputs):
         torch.manual_seed(5)
         with torch.no_grad():

@@ -239,8 +239,8 @@ def _displace_gripper(sim, rng, level: int) -> None:
         for _ in range(10):
             mujoco.mj_step(sim.model, sim.data, nstep=sim.n_substeps)
     sim.data.qvel[:] = 0.0
-    # There, out of view, an unperturbed frame 0 has the mocap's green guide lines; the first step snaps it onto
-    # the gripper, so frame 0 shows no lines either way.
+    # Back where the reset left it: there its green guide lines are out of view in an unperturbed frame 0, and the
+    # first step snaps it onto the gripper, so frame 0 shows no lines either way.
     sim.data.mocap_pos[0] = at_reset
     mujoco.mj_forward(sim.model, sim.data)
 
