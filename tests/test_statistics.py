@@ -201,7 +201,7 @@ def test_fit_check_compares_with_a_state_ridge_and_warns_on_lerobot_stats(make_c
 
     from lerobot_policy_jepawam.fit_check import fit_report, main
 
-    root = write_goal_dataset(tmp_path / "data", episodes=4, length=10, images=True)
+    root = write_goal_dataset(tmp_path / "data", episodes=6, length=10, images=True)
     meta = LeRobotDatasetMetadata(REPO, root=root)
     stored = load_stats(root)
     torch.manual_seed(0)
@@ -210,15 +210,18 @@ def test_fit_check_compares_with_a_state_ridge_and_warns_on_lerobot_stats(make_c
     policy.save_pretrained(ckpt)
     for pipeline in make_jepa_wam_pre_post_processors(policy.config, dataset_stats=meta.stats):
         pipeline.save_pretrained(ckpt)
-    report = fit_report(ckpt, REPO, root, heldout_every=2, max_frames=6)
-    assert report.heldout_episodes == [1, 3] and report.heldout_in_training and report.frames == 6
+    report = fit_report(ckpt, REPO, root, heldout_every=3, max_frames=6)
+    assert report.heldout_episodes == [2, 5] and report.heldout_in_training and report.frames == 6
+    assert sorted(report.by_task) == sorted(TASKS) and [t["frames"] for t in report.by_task.values()] == [3, 3]
+    assert report.policy_mse == pytest.approx(np.mean([t["policy_mse"] for t in report.by_task.values()]))
     assert report.ridge_mse < 0.1 * report.mean_action_mse  # the action is a linear map of the state
     assert np.isfinite(report.policy_mse) and report.warnings == []
 
     for pipeline in make_jepa_wam_pre_post_processors(policy.config, dataset_stats=stored):
         pipeline.save_pretrained(ckpt)
-    main([f"--policy.path={ckpt}", f"--dataset.repo_id={REPO}", f"--dataset.root={root}", "--heldout_every=2",
+    main([f"--policy.path={ckpt}", f"--dataset.repo_id={REPO}", f"--dataset.root={root}", "--heldout_every=3",
           "--max_frames=2", f"--json={tmp_path / 'report.json'}"])
     report = json.loads((tmp_path / "report.json").read_text())
     assert OBS_STATE in report["warnings"] and report["beyond_range"][OBS_STATE] > 0.5
-    assert "state-only ridge" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "state-only ridge" in out and all(f"{task!r} (1 frames)" in out for task in TASKS)

@@ -6,6 +6,8 @@ baselines fitted on the other episodes: ridge regression from the normalised sta
 A policy worse than the state-only ridge has not learnt what its state alone tells it. It also reports the
 share of the dataset's frames that the checkpoint's normaliser puts beyond ±1.5 (state before its clamp),
 and warns above a few percent: LeRobot 0.6.1's stored statistics fail this check on most datasets.
+On a multi-task dataset the held-out frames are drawn evenly from each task and the errors are also given per
+task: a policy can fit reach and have learnt nothing of push, which one pooled number hides.
 
     jepawam-fit-check --policy.path=outputs/train/.../pretrained_model --dataset.repo_id=local/fetch \\
         --dataset.root=DIR [--heldout_every=10] [--max_frames=256]
@@ -36,6 +38,7 @@ class FitReport:
     policy_mse: float
     ridge_mse: float
     mean_action_mse: float
+    by_task: dict[str, dict[str, float]]  # instruction: {"frames", "policy_mse", "ridge_mse", "mean_action_mse"}
     beyond_range: dict[str, float]  # share of all frames beyond ±RANGE_LIMIT under the checkpoint's stats
     warnings: list[str]
 
@@ -102,25 +105,33 @@ def fit_report(policy_path: Path, repo_id: str, root: Path | None = None, heldou
     warnings = warn_if_out_of_range(beyond, f"the statistics saved in {policy_path}")
 
     heldout, in_training = _heldout(policy_path, meta.total_episodes, heldout_every)
-    episode = read_frames(meta.root, meta.features, ["episode_index"])["episode_index"][:, 0]
-    test = np.isin(episode, heldout)
+    index = read_frames(meta.root, meta.features, ["episode_index", "task_index"])
+    test = np.isin(index["episode_index"][:, 0], heldout)
+    task = index["task_index"][:, 0].astype(np.int64)
     clamped = np.clip(state, -1.0, 1.0)  # what the policy's clamp step hands it
     weights = ridge_fit(clamped[~test], action[~test])
-    test_indices = np.flatnonzero(test)
     rng = np.random.default_rng(seed)
-    if len(test_indices) > max_frames:
-        test_indices = np.sort(rng.choice(test_indices, max_frames, replace=False))
+    per_task = max(1, max_frames // len(np.unique(task[test])))
+    chosen = []
+    for t in np.unique(task[test]):
+        of_task = np.flatnonzero(test & (task == t))
+        chosen.append(rng.choice(of_task, min(per_task, len(of_task)), replace=False))
+    test_indices = np.sort(np.concatenate(chosen))
 
     policy = get_policy_class(config.type).from_pretrained(policy_path, config=config).eval()
     torch.manual_seed(seed)
     predicted, expert = policy_first_actions(policy, preprocessor, dataset, test_indices.tolist())
-    ridge = ridge_predict(weights, clamped[test_indices])
-    return FitReport(
-        heldout_episodes=heldout, heldout_in_training=in_training, frames=len(test_indices),
-        policy_mse=float(np.mean((predicted - expert) ** 2)),
-        ridge_mse=float(np.mean((ridge - action[test_indices]) ** 2)),
-        mean_action_mse=float(np.mean((action[~test].mean(0) - action[test_indices]) ** 2)),
-        beyond_range=beyond, warnings=warnings)
+    errors = {"policy_mse": ((predicted - expert) ** 2).mean(1),
+              "ridge_mse": ((ridge_predict(weights, clamped[test_indices]) - action[test_indices]) ** 2).mean(1),
+              "mean_action_mse": ((action[~test].mean(0) - action[test_indices]) ** 2).mean(1)}
+    names = {int(i): name for name, i in meta.tasks["task_index"].items()}
+    by_task = {}
+    for t in np.unique(task[test_indices]):
+        of_task = task[test_indices] == t
+        by_task[names[t]] = {"frames": int(of_task.sum()), **{k: float(e[of_task].mean()) for k, e in errors.items()}}
+    return FitReport(heldout_episodes=heldout, heldout_in_training=in_training, frames=len(test_indices),
+                     **{k: float(e.mean()) for k, e in errors.items()}, by_task=by_task,
+                     beyond_range=beyond, warnings=warnings)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -129,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--dataset.repo_id", dest="repo_id", required=True)
     parser.add_argument("--dataset.root", dest="root", type=Path, default=None)
     parser.add_argument("--heldout_every", type=int, default=10)
-    parser.add_argument("--max_frames", type=int, default=256, help="held-out frames the policy is run on")
+    parser.add_argument("--max_frames", type=int, default=256, help="held-out frames the policy is run on, shared evenly by the tasks")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", type=Path, default=None, help="also write the report there")
@@ -141,6 +152,10 @@ def main(argv: list[str] | None = None) -> None:
     print(f"first action vs the expert's on {report.frames} frames of {len(report.heldout_episodes)} {where} "
           f"(MSE, normalised units): policy {report.policy_mse:.4f} | state-only ridge {report.ridge_mse:.4f} | "
           f"mean action {report.mean_action_mse:.4f}")
+    if len(report.by_task) > 1:
+        for name, task in report.by_task.items():
+            print(f"  {name!r} ({task['frames']} frames): policy {task['policy_mse']:.4f} | "
+                  f"ridge {task['ridge_mse']:.4f} | mean action {task['mean_action_mse']:.4f}")
     if report.policy_mse > report.ridge_mse:
         print("the policy is worse than a linear map of the state alone: it does not use what its state carries")
     for key, share in report.beyond_range.items():
