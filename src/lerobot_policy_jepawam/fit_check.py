@@ -111,9 +111,10 @@ def fit_report(policy_path: Path, repo_id: str, root: Path | None = None, heldou
     clamped = np.clip(state, -1.0, 1.0)  # what the policy's clamp step hands it
     weights = ridge_fit(clamped[~test], action[~test])
     rng = np.random.default_rng(seed)
-    per_task = max(1, max_frames // len(np.unique(task[test])))
+    heldout_tasks = np.unique(task[test])
+    per_task = max(1, max_frames // len(heldout_tasks))
     chosen = []
-    for t in np.unique(task[test]):
+    for t in heldout_tasks:
         of_task = np.flatnonzero(test & (task == t))
         chosen.append(rng.choice(of_task, min(per_task, len(of_task)), replace=False))
     test_indices = np.sort(np.concatenate(chosen))
@@ -126,7 +127,7 @@ def fit_report(policy_path: Path, repo_id: str, root: Path | None = None, heldou
               "mean_action_mse": ((action[~test].mean(0) - action[test_indices]) ** 2).mean(1)}
     names = {int(i): name for name, i in meta.tasks["task_index"].items()}
     by_task = {}
-    for t in np.unique(task[test_indices]):
+    for t in heldout_tasks:  # each drew at least one frame
         of_task = task[test_indices] == t
         by_task[names[t]] = {"frames": int(of_task.sum()), **{k: float(e[of_task].mean()) for k, e in errors.items()}}
     return FitReport(heldout_episodes=heldout, heldout_in_training=in_training, frames=len(test_indices),
@@ -140,7 +141,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--dataset.repo_id", dest="repo_id", required=True)
     parser.add_argument("--dataset.root", dest="root", type=Path, default=None)
     parser.add_argument("--heldout_every", type=int, default=10)
-    parser.add_argument("--max_frames", type=int, default=256, help="held-out frames the policy is run on, shared evenly by the tasks")
+    parser.add_argument("--max_frames", type=int, default=256,
+                        help="held-out frames the policy is run on, shared evenly by the tasks")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", type=Path, default=None, help="also write the report there")
