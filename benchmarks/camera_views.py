@@ -37,12 +37,8 @@ def visible_pixels(env: fetch_env.FetchLanguageEnv, geom: int, site: int) -> np.
     env.sim._render_callback()
     counts = []
     renderer.enable_segmentation_rendering()
-    for azimuth, elevation, distance in env.camera_poses.values():
-        camera = mujoco.MjvCamera()
-        camera.type = mujoco.mjtCamera.mjCAMERA_FREE
-        camera.lookat[:], camera.azimuth, camera.elevation, camera.distance = (fetch_env.LOOKAT, azimuth, elevation,
-                                                                               distance)
-        renderer.update_scene(env.sim.data, camera=camera)
+    for pose in env.camera_poses.values():
+        renderer.update_scene(env.sim.data, camera=fetch_env.free_camera(pose))
         ids, types = np.moveaxis(renderer.render(), -1, 0)
         counts.append([((ids == geom) & (types == mujoco.mjtObj.mjOBJ_GEOM)).sum(),
                        ((ids == site) & (types == mujoco.mjtObj.mjOBJ_SITE)).sum()])

@@ -42,6 +42,15 @@ LOOKAT = (1.3, 0.75, 0.45)
 EPISODE_LENGTH = 50
 
 
+def free_camera(pose: tuple[float, float, float]) -> mujoco.MjvCamera:
+    """A MuJoCo free camera at `pose` (azimuth, elevation, distance) around LOOKAT."""
+    azimuth, elevation, distance = pose
+    camera = mujoco.MjvCamera()
+    camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+    camera.lookat[:], camera.azimuth, camera.elevation, camera.distance = LOOKAT, azimuth, elevation, distance
+    return camera
+
+
 class FetchLanguageEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
 
@@ -129,11 +138,7 @@ class FetchLanguageEnv(gym.Env):
         renderer = self._renderers[self.current]
         views = {}
         for camera in cameras:
-            azimuth, elevation, distance = self.camera_poses[camera]
-            cam = mujoco.MjvCamera()
-            cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-            cam.lookat[:], cam.azimuth, cam.elevation, cam.distance = LOOKAT, azimuth, elevation, distance
-            renderer.update_scene(self.sim.data, camera=cam)
+            renderer.update_scene(self.sim.data, camera=free_camera(self.camera_poses[camera]))
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             views[camera] = renderer.render().copy()
