@@ -247,7 +247,8 @@ def test_quickstart_smoke_runs_end_to_end(tmp_path):
     assert results["encoder"] == {"source": "pretrained", "sha256": encoder_fingerprint(encoder)}
     assert (out / "training_loss.png").stat().st_size > 0 and list(out.glob("rollout_*.mp4"))
     assert "untrained" in log
-    for noise in ("Traceback", "OSError", "FutureWarning", "Adroit", "Map:", "Writing model shards"):
+    for noise in ("Traceback", "OSError", "FutureWarning", "Adroit", "Map:", "Writing model shards",
+                  "No accelerated backend", "is not available"):
         assert noise not in log, f"the quickstart's terminal shows {noise!r}"
     proc = subprocess.run([str(BIN / "jepawam-quickstart"), "--smoke", f"--output_dir={out}"],
                           capture_output=True, text=True)

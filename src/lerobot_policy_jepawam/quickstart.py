@@ -115,7 +115,9 @@ def check_policy_flags(flags: list[str]) -> str | None:
         if name not in fields:
             return f"--policy.{name}: jepa_wam has no such field"
     try:
-        draccus.parse(JepaWamConfig, args=["--preset=tiny", *("--" + f.removeprefix("--policy.") for f in flags)])
+        # With the device the CLIs get: without it LeRobot warns that it picked the CPU.
+        draccus.parse(JepaWamConfig, args=["--preset=tiny", "--device=cpu",
+                                           *("--" + f.removeprefix("--policy.") for f in flags)])
     except draccus.utils.ParsingError as err:  # the value's own message is the cause draccus wraps
         return f"{' '.join(flags)}: {err.__cause__ or err}"
     return None
