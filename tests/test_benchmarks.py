@@ -33,28 +33,28 @@ def _run(cmd: list[str], timeout: int) -> str:
 
 def test_tiny_latency_benchmark(tmp_path):
     out_json = tmp_path / "latency.json"
-    log = _run([sys.executable, str(SCRIPT), "--tiny", "--repeats", "1", "--warmup", "0",
+    # Three views here, two in the bf16 run below: each row is a process of its own, so one setting each.
+    log = _run([sys.executable, str(SCRIPT), "--tiny", "--repeats", "1", "--warmup", "0", "--views", "3",
                 "--workdir", str(tmp_path / "backbones"), "--json", str(out_json)], timeout=120)
     report = json.loads(out_json.read_text())
     assert report["meta"]["random_init"] and report["meta"]["tiny"]
     assert "random initialisation" in log
     rows = {(row["model"], row["views"]): row for row in report["rows"]}
-    assert sorted(rows) == sorted((model, views) for model in ROWS for views in (2, 3))
+    assert sorted(rows) == sorted((model, 3) for model in ROWS)
     for name, row in rows.items():
         assert "error" not in row, f"{name}: {row.get('error')}"
         assert row["median_ms"] > 0 and row["gflop"] > 0 and row["peak_rss_mb"] > 0 and row["weight_mb"] > 0
         assert row["peak_rss_since"] == "built" and row["build_peak_rss_mb"] > 0  # Linux resets the high-water mark
         assert 0 < row["start_rss_mb"] < row["peak_rss_mb"]
-    for views in (2, 3):
-        assert rows["pi05", views]["ratio_to_pi05"] == pytest.approx(1.0)
-        summary = report["summary"][str(views)]
-        assert summary["sum_of_parts_ms"] == pytest.approx(sum(rows[p, views]["median_ms"] for p in PARTS))
-        assert summary["deployed_over_parts"] > 0
-        in_process = rows["jepa_wam", views]["parts_in_process_ms"]
-        assert sorted(in_process) == sorted(PARTS) and min(in_process.values()) > 0
-        assert summary["deployed_over_parts_in_process"] == pytest.approx(
-            rows["jepa_wam", views]["median_ms"] / sum(in_process.values()))
-        assert 0 < summary["rss_over_weights_without_libraries"] < summary["rss_over_weights"]
+    assert rows["pi05", 3]["ratio_to_pi05"] == pytest.approx(1.0)
+    summary = report["summary"]["3"]
+    assert summary["sum_of_parts_ms"] == pytest.approx(sum(rows[p, 3]["median_ms"] for p in PARTS))
+    assert summary["deployed_over_parts"] > 0
+    in_process = rows["jepa_wam", 3]["parts_in_process_ms"]
+    assert sorted(in_process) == sorted(PARTS) and min(in_process.values()) > 0
+    assert summary["deployed_over_parts_in_process"] == pytest.approx(
+        rows["jepa_wam", 3]["median_ms"] / sum(in_process.values()))
+    assert 0 < summary["rss_over_weights_without_libraries"] < summary["rss_over_weights"]
 
 
 def test_tiny_latency_benchmark_in_bf16(tmp_path):

@@ -18,6 +18,7 @@ import torch
 from conftest import CAMERAS, TASKS, tiny_overrides, write_dataset
 from test_statistics import assert_global_quantiles, saved_normaliser_stats
 
+from lerobot_policy_jepawam import quickstart
 from lerobot_policy_jepawam.feature_cache import encoder_fingerprint
 from lerobot_policy_jepawam.quickstart import PRETRAINED_ENCODER
 from lerobot_policy_jepawam.tiny import write_tiny_qwen, write_tiny_vjepa
@@ -66,16 +67,30 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-def test_plugin_is_discovered_by_lerobot_without_flags(tmp_path):
+def test_after_install_a_fresh_process_finds_the_policy_and_the_env_without_flags(tmp_path):
+    """One interpreter, as a CLI starts: the plugin must not pay robosuite's import, yet once LeRobot's LIBERO env
+    is imported it finds the repack's initial states (unadapted: FileNotFoundError on `<task>.pruned_init`)."""
     code = (
-        "import importlib.metadata as md\n"
+        "import importlib.metadata as md, sys\n"
         "assert 'lerobot_policy_jepawam' in {d.metadata['Name'] for d in md.distributions()}\n"
         "from lerobot.utils.import_utils import register_third_party_plugins\n"
         "register_third_party_plugins()\n"
+        "assert 'robosuite' not in sys.modules and 'lerobot.envs.libero' not in sys.modules\n"
         "from lerobot.configs.policies import PreTrainedConfig\n"
-        "from lerobot.policies.factory import get_policy_class, make_pre_post_processors\n"
-        "assert 'jepa_wam' in PreTrainedConfig.get_known_choices()\n"
+        "from lerobot.policies.factory import get_policy_class\n"
+        "assert {'jepa_wam', 'pi05_jepa'} <= set(PreTrainedConfig.get_known_choices())\n"
         "assert get_policy_class('jepa_wam').__name__ == 'JepaWamPolicy'\n"
+        "from dataclasses import dataclass\n"
+        "import draccus\n"
+        "from lerobot.envs.configs import EnvConfig\n"
+        "@dataclass\n"
+        "class Eval:\n"
+        "    env: EnvConfig\n"
+        "cfg = draccus.parse(Eval, args=['--env.type=jepawam_fetch', '--env.task=push', '--env.image_size=96']).env\n"
+        "assert type(cfg).__name__ == 'JepaWamFetchEnvConfig' and cfg.features['pixels/front'].shape == (96, 96, 3)\n"
+        "import lerobot.envs.libero as libero\n"
+        "from lerobot_policy_jepawam.libero_offline import _suite_init_states\n"
+        "assert libero.get_task_init_states is _suite_init_states\n"
     )
     _run([sys.executable, "-c", code], tmp_path)
 
@@ -83,46 +98,6 @@ def test_plugin_is_discovered_by_lerobot_without_flags(tmp_path):
 def _policy_flags(backbones) -> list[str]:
     flags = [f"--policy.{k}={v}" for k, v in tiny_overrides(backbones).items()]
     return flags + [f"--policy.camera_keys={json.dumps(CAMERAS)}", "--policy.device=cpu", "--policy.push_to_hub=false"]
-
-
-@pytest.mark.slow
-def test_train_resume_and_eval_from_a_self_contained_checkpoint(tmp_path):
-    backbones = type("B", (), {})()
-    backbones.qwen = write_tiny_qwen(tmp_path / "backbones" / "qwen", corpus=TASKS)
-    backbones.vjepa = write_tiny_vjepa(tmp_path / "backbones" / "vjepa.pt")
-    data = write_dataset(tmp_path / "data")
-    out = tmp_path / "train"
-    common = ["--dataset.repo_id=local/jepawam_toy", f"--dataset.root={data}", "--batch_size=2",
-              "--num_workers=0", "--log_freq=1", "--save_freq=2", "--wandb.enable=false", "--seed=1"]
-    log = _run([str(BIN / "lerobot-train"), "--policy.type=jepa_wam", *_policy_flags(backbones), *common,
-                "--steps=4", f"--output_dir={out}"], tmp_path)
-    # Both losses are logged, and the transition loss is live (future frames arrived through delta indices).
-    transition = [float(x) for x in re.findall(r"transition_loss:([0-9.]+)", log)]
-    assert "action_loss:" in log and transition and min(transition) > 0
-    ckpt = out / "checkpoints" / "000004" / "pretrained_model"
-    assert (ckpt / "model.safetensors").is_file() and (ckpt / "qwen" / "tokenizer.json").is_file()
-    # Normalised by the quantiles of all frames (not LeRobot's per-episode averages), then the state clamped.
-    assert_global_quantiles(saved_normaliser_stats(ckpt), data)
-    assert "jepa_wam_clamp_state" in (ckpt / "policy_preprocessor.json").read_text()
-
-    _run([str(BIN / "lerobot-train"), "--resume=true",
-          f"--config_path={out / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}",
-          "--steps=6"], tmp_path)
-    assert (out / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors").is_file()
-    step = json.loads((out / "checkpoints" / "000006" / "training_state" / "training_step.json").read_text())
-    assert step["step"] == 6
-
-    # The eval machine has only the checkpoint directory: no Qwen dir, no V-JEPA file, no dataset.
-    deployed = tmp_path / "deployed"
-    shutil.copytree(out / "checkpoints" / "000006" / "pretrained_model", deployed)
-    shutil.rmtree(tmp_path / "backbones")
-    shutil.rmtree(data)
-    eval_dir = tmp_path / "eval"
-    _run([str(BIN / "lerobot-eval"), f"--policy.path={deployed}", "--policy.device=cpu", "--policy.deploy_only=true",
-          "--env.type=jepawam_toy", "--env.discover_packages_path=jepawam_toy_env",
-          "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={eval_dir}"], tmp_path)
-    info = json.loads((eval_dir / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 2
 
 
 def test_dataset_delivers_t_and_t_plus_delta_clamped_at_episode_end(tmp_path, make_config):
@@ -155,15 +130,31 @@ def _logged_losses(log: str) -> dict[int, str]:
 
 
 @pytest.mark.slow
-def test_resume_is_exact(tmp_path, backbones):
-    """4 steps straight == 2 steps, then --resume=true for 2 more: same parameters, same logged losses."""
+def test_train_resume_exactly_and_eval_from_a_self_contained_checkpoint(tmp_path):
+    """4 steps straight == the same run resumed (--resume=true) from its step-2 checkpoint: same logged losses,
+    same parameters. Then lerobot-eval on that checkpoint directory alone."""
+    from safetensors.torch import load_file
+
+    backbones = type("B", (), {})()
+    backbones.qwen = write_tiny_qwen(tmp_path / "backbones" / "qwen", corpus=TASKS)
+    backbones.vjepa = write_tiny_vjepa(tmp_path / "backbones" / "vjepa.pt")
     data = write_dataset(tmp_path / "data")
-    common = ["--policy.type=jepa_wam", *_policy_flags(backbones), "--dataset.repo_id=local/jepawam_toy",
-              f"--dataset.root={data}", "--batch_size=2", "--num_workers=0", "--log_freq=1", "--save_freq=2",
-              "--wandb.enable=false", "--seed=3", "--steps=4"]
-    straight = _logged_losses(_run([str(BIN / "lerobot-train"), *common, f"--output_dir={tmp_path / 'a'}"], tmp_path))
-    _run([str(BIN / "lerobot-train"), *common, f"--output_dir={tmp_path / 'b'}"], tmp_path)
-    ckpts = tmp_path / "b" / "checkpoints"
+    out = tmp_path / "train"
+    ckpts = out / "checkpoints"
+    log = _run([str(BIN / "lerobot-train"), "--policy.type=jepa_wam", *_policy_flags(backbones),
+                "--dataset.repo_id=local/jepawam_toy", f"--dataset.root={data}", "--batch_size=2", "--num_workers=0",
+                "--log_freq=1", "--save_freq=2", "--wandb.enable=false", "--seed=3", "--steps=4",
+                f"--output_dir={out}"], tmp_path)
+    # Both losses are logged, and the transition loss is live (future frames arrived through delta indices).
+    transition = [float(x) for x in re.findall(r"transition_loss:([0-9.]+)", log)]
+    assert "action_loss:" in log and transition and min(transition) > 0
+    ckpt = ckpts / "000004" / "pretrained_model"
+    assert (ckpt / "model.safetensors").is_file() and (ckpt / "qwen" / "tokenizer.json").is_file()
+    # Normalised by the quantiles of all frames (not LeRobot's per-episode averages), then the state clamped.
+    assert_global_quantiles(saved_normaliser_stats(ckpt), data)
+    assert "jepa_wam_clamp_state" in (ckpt / "policy_preprocessor.json").read_text()
+
+    straight, straight_weights = _logged_losses(log), load_file(ckpt / "model.safetensors")
     shutil.rmtree(ckpts / "000004")
     (ckpts / "last").unlink()
     (ckpts / "last").symlink_to("000002")
@@ -171,11 +162,22 @@ def test_resume_is_exact(tmp_path, backbones):
                                    f"--config_path={ckpts / '000002' / 'pretrained_model' / 'train_config.json'}"],
                                   tmp_path))
     assert sorted(resumed) == [3, 4] and all(resumed[s] == straight[s] for s in (3, 4)), (straight, resumed)
-    from safetensors.torch import load_file
+    assert json.loads((ckpts / "000004" / "training_state" / "training_step.json").read_text())["step"] == 4
+    weights = load_file(ckpt / "model.safetensors")
+    assert weights.keys() == straight_weights.keys() and all(torch.equal(weights[k], straight_weights[k])
+                                                             for k in weights)
 
-    a = load_file(tmp_path / "a" / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors")
-    b = load_file(ckpts / "000004" / "pretrained_model" / "model.safetensors")
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # The eval machine has only the checkpoint directory: no Qwen dir, no V-JEPA file, no dataset.
+    deployed = tmp_path / "deployed"
+    shutil.copytree(ckpt, deployed)
+    shutil.rmtree(tmp_path / "backbones")
+    shutil.rmtree(data)
+    eval_dir = tmp_path / "eval"
+    _run([str(BIN / "lerobot-eval"), f"--policy.path={deployed}", "--policy.device=cpu", "--policy.deploy_only=true",
+          "--env.type=jepawam_toy", "--env.discover_packages_path=jepawam_toy_env",
+          "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={eval_dir}"], tmp_path)
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2
 
 
 @pytest.mark.slow
@@ -214,24 +216,8 @@ def _hung_ranks(probe: Path) -> str:
     return "\n".join(f"--- {rank} hung; its threads:\n{stacks}" for rank, stacks in dumps.items())
 
 
-def test_env_type_resolves_through_lerobot_parser_after_install(tmp_path):
-    code = (
-        "from lerobot.utils.import_utils import register_third_party_plugins\n"
-        "register_third_party_plugins()\n"
-        "from dataclasses import dataclass\n"
-        "import draccus\n"
-        "from lerobot.envs.configs import EnvConfig\n"
-        "@dataclass\n"
-        "class Eval:\n"
-        "    env: EnvConfig\n"
-        "cfg = draccus.parse(Eval, args=['--env.type=jepawam_fetch', '--env.task=push', '--env.image_size=96']).env\n"
-        "assert type(cfg).__name__ == 'JepaWamFetchEnvConfig' and cfg.features['pixels/front'].shape == (96, 96, 3)\n"
-    )
-    _run([sys.executable, "-c", code], tmp_path)
-
-
 @pytest.mark.slow
-def test_quickstart_smoke_runs_end_to_end(tmp_path):
+def test_quickstart_smoke_runs_end_to_end(tmp_path, capsys):
     """With an ablation row's flag, which has to reach the cache (it holds that target), lerobot-train and the
     untrained twin alike."""
     out, row = tmp_path / "qs", "--policy.transition_target=future"
@@ -250,9 +236,9 @@ def test_quickstart_smoke_runs_end_to_end(tmp_path):
     for noise in ("Traceback", "OSError", "FutureWarning", "Adroit", "Map:", "Writing model shards",
                   "No accelerated backend", "is not available"):
         assert noise not in log, f"the quickstart's terminal shows {noise!r}"
-    proc = subprocess.run([str(BIN / "jepawam-quickstart"), "--smoke", f"--output_dir={out}"],
-                          capture_output=True, text=True)
-    assert proc.returncode != 0 and "--overwrite" in proc.stderr  # an earlier run is never clobbered silently
+    with pytest.raises(SystemExit):  # an earlier run is never clobbered silently
+        quickstart.main(["--smoke", f"--output_dir={out}"])
+    assert "--overwrite" in capsys.readouterr().err and (out / "results.json").is_file()
 
 
 def test_quickstart_terminal_shows_progress_and_errors_not_library_noise(tmp_path):

@@ -8,7 +8,6 @@ on the same weights. And `lerobot-eval` runs the imported release on LIBERO, off
 """
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -136,14 +135,3 @@ def test_vjepa_image_and_target_paths_and_cosine_head_match(release):
     torch.testing.assert_close(z_t[0], expected["image_features"], **TOL)
     torch.testing.assert_close(target[0], expected["target_features"], **TOL)
     torch.testing.assert_close(cosine, expected["cosine_prediction"], **TOL)
-
-
-def test_plugin_adapts_lerobot_libero_only_once_lerobot_imports_it(tmp_path):
-    """Every CLI imports the plugin: it must not pay robosuite's import, yet LeRobot's env must find the repack's
-    initial states (without the adaptation: FileNotFoundError on `<task>.pruned_init`)."""
-    code = ("import sys, lerobot_policy_jepawam\n"
-            "assert 'robosuite' not in sys.modules and 'lerobot.envs.libero' not in sys.modules\n"
-            "import lerobot.envs.libero as libero\n"
-            "from lerobot_policy_jepawam.libero_offline import _suite_init_states\n"
-            "assert libero.get_task_init_states is _suite_init_states\n")
-    _run([sys.executable, "-c", code], tmp_path)
