@@ -19,7 +19,7 @@ from conftest import CAMERAS, TASKS, tiny_overrides, write_dataset
 from test_statistics import assert_global_quantiles, saved_normaliser_stats
 
 from lerobot_policy_jepawam import quickstart
-from lerobot_policy_jepawam.feature_cache import encoder_fingerprint
+from lerobot_policy_jepawam.feature_cache import FeatureCache, encoder_fingerprint
 from lerobot_policy_jepawam.quickstart import PRETRAINED_ENCODER
 from lerobot_policy_jepawam.tiny import write_tiny_qwen, write_tiny_vjepa
 from lerobot_policy_jepawam.vjepa import build_encoder, load_pretrained
@@ -226,6 +226,10 @@ def test_quickstart_smoke_runs_end_to_end(tmp_path, capsys):
     results = json.loads((out / "results.json").read_text())
     assert set(results["success_pc"]["trained"]) == {"reach", "push", "pick_place"}
     assert results["plan"]["policy_flags"] == [row]
+    # jepawam-cache wrote the frozen features and their targets, and lerobot-train's transition loss read them.
+    assert "feature cache ready" in (out / "cache.log").read_text()
+    assert FeatureCache(out / "features").meta["contents"] == ["current", "target"]
+    assert min(float(x) for x in re.findall(r"transition_loss:([0-9.]+)", (out / "train.log").read_text())) > 0
     for checkpoint in (out / "train" / "checkpoints" / "last", out / "untrained"):
         assert json.loads((checkpoint / "pretrained_model" / "config.json").read_text())["transition_target"] == "future"
     encoder = build_encoder("vit_tiny_96")

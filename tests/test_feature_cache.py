@@ -2,7 +2,6 @@
 with other settings is refused, and an interrupted build resumes where it stopped."""
 
 import json
-import re
 from pathlib import Path
 
 import numpy as np
@@ -155,22 +154,6 @@ def test_an_interrupted_build_resumes_without_redoing_finished_shards(backbones,
             assert np.array_equal(np.load(tmp_path / "cache" / name), np.load(tmp_path / "whole" / name))
     meta_file = json.loads((tmp_path / "cache" / "meta.json").read_text())
     assert meta_file["dataset"]["total_frames"] == 20 and meta_file["camera_keys"] == policy.config.camera_keys
-
-
-@pytest.mark.slow
-def test_cache_cli_then_lerobot_train_reads_it(backbones, data, tmp_path):
-    from test_cli import BIN, _policy_flags, _run
-
-    cache = tmp_path / "cache"
-    log = _run([str(BIN / "jepawam-cache"), f"--dataset.repo_id={REPO}", f"--dataset.root={data}",
-                "--policy.type=jepa_wam", *_policy_flags(backbones), f"--cache_dir={cache}", "--num_workers=0"],
-               tmp_path)
-    assert "feature cache ready" in log and FeatureCache(cache).meta["contents"] == ["current", "target"]
-    log = _run([str(BIN / "lerobot-train"), "--policy.type=jepa_wam", *_policy_flags(backbones),
-                f"--policy.feature_cache={cache}", f"--dataset.repo_id={REPO}", f"--dataset.root={data}",
-                "--batch_size=2", "--num_workers=0", "--log_freq=1", "--steps=2", "--save_checkpoint=false",
-                "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}"], tmp_path)
-    assert min(float(x) for x in re.findall(r"transition_loss:([0-9.]+)", log)) > 0
 
 
 def test_pi05_jepa_reads_the_same_teacher_targets_from_the_cache(data, tmp_path):
