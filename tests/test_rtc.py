@@ -25,9 +25,9 @@ PREDICTIONS = ["velocity", "x"]
 CHUNK, HORIZON, DELAY = 8, 6, 2
 
 
-def _policy(make_config, prediction: str, **overrides) -> JepaWamPolicy:
+def _policy(make_config, prediction: str, chunk_size: int = CHUNK, **overrides) -> JepaWamPolicy:
     torch.manual_seed(0)
-    return JepaWamPolicy(make_config(action_prediction=prediction, chunk_size=CHUNK, n_action_steps=4,
+    return JepaWamPolicy(make_config(action_prediction=prediction, chunk_size=chunk_size, n_action_steps=4,
                                      **overrides)).eval()
 
 
@@ -125,14 +125,18 @@ def test_pi05_jepa_keeps_pi05s_rtc():
 # --- lerobot-rollout against the simulator --------------------------------------------------------------------
 
 IMAGE = 48
+# The rollout's chunk: after a merge it still holds 14 ticks of actions, 9x an inference, so one stall of a few
+# inferences on a shared machine leaves the queue fed (LeRobot then drops as many actions as its slowest inference).
+ROLLOUT_CHUNK = 16
 
 
 def _write_checkpoint(make_config, prediction: str, root: Path) -> tuple[Path, float]:
     """A tiny JEPA-WAM for the Fetch env's features (two cameras, 10-D proprio, 4-D actions) saved with its
-    processors, and its seconds per chunk on this machine (processors included, median of 3 after a warm-up)."""
+    processors, and its seconds per guided chunk on this machine, as the RTC loop infers them (processors
+    included, median of 3 after a warm-up): guidance differentiates through the DiT, which plain sampling does not."""
     features = {f"observation.images.{cam}": PolicyFeature(FeatureType.VISUAL, (3, IMAGE, IMAGE))
                 for cam in ("front", "side")}
-    policy = _policy(make_config, prediction, camera_keys=list(features),
+    policy = _policy(make_config, prediction, chunk_size=ROLLOUT_CHUNK, camera_keys=list(features),
                      input_features=features | {OBS_STATE: PolicyFeature(FeatureType.STATE, (10,))},
                      output_features={ACTION: PolicyFeature(FeatureType.ACTION, (4,))})
     stats = {OBS_STATE: {"q01": -torch.ones(10), "q99": torch.ones(10)},
@@ -149,10 +153,12 @@ def _write_checkpoint(make_config, prediction: str, root: Path) -> tuple[Path, f
     batch = {OBS_STATE: torch.tensor([[obs[k] for k in obs if k.endswith(".pos")]]), "task": ["reach"]}
     batch |= {f"observation.images.{cam}": torch.from_numpy(obs[cam]).permute(2, 0, 1)[None] / 255
               for cam in ("front", "side")}
+    _set_rtc(policy, RTCConfig(execution_horizon=HORIZON))
+    leftover = torch.zeros(HORIZON, 4)
     times = []
     for _ in range(4):
         start = time.perf_counter()
-        post(policy.predict_action_chunk(pre(dict(batch))))
+        post(policy.predict_action_chunk(pre(dict(batch)), inference_delay=DELAY, prev_chunk_left_over=leftover))
         times.append(time.perf_counter() - start)
     return directory, sorted(times[1:])[1]
 
@@ -202,7 +208,7 @@ def test_rollout_rtc_engine_keeps_its_queue_fed_against_the_sim(monkeypatch, che
     """200 control ticks of `lerobot-rollout --inference.type=rtc`: the engine's background thread infers chunk
     after chunk, each guided by the previous one's leftover, and the control loop never finds the queue empty once
     the first chunk is in. The control rate comes from the policy's measured latency (this machine's load varies it
-    severalfold): one inference spans ~1.5 ticks, and a merged chunk holds 6 more ticks of actions, 4x the latency."""
+    severalfold): one inference spans ~1.5 ticks, and a merged chunk holds 14 more ticks of actions."""
     checkpoint, latency = checkpoints[prediction]
     fps = min(25.0, 1.5 / latency)  # the env's own rate at most
     calls, empty, ticks = [], [], []
