@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import psutil
 import pytest
@@ -132,12 +133,11 @@ def _logged_losses(log: str) -> dict[int, str]:
 @pytest.mark.slow
 def test_train_resume_exactly_and_eval_from_a_self_contained_checkpoint(tmp_path):
     """4 steps straight == the same run resumed (--resume=true) from its step-2 checkpoint: same logged losses,
-    same parameters. Then lerobot-eval on that checkpoint directory alone."""
+    same parameters; resumed again, it runs on to 6. Then lerobot-eval on that checkpoint directory alone."""
     from safetensors.torch import load_file
 
-    backbones = type("B", (), {})()
-    backbones.qwen = write_tiny_qwen(tmp_path / "backbones" / "qwen", corpus=TASKS)
-    backbones.vjepa = write_tiny_vjepa(tmp_path / "backbones" / "vjepa.pt")
+    backbones = SimpleNamespace(qwen=write_tiny_qwen(tmp_path / "backbones" / "qwen", corpus=TASKS),
+                                vjepa=write_tiny_vjepa(tmp_path / "backbones" / "vjepa.pt"))
     data = write_dataset(tmp_path / "data")
     out = tmp_path / "train"
     ckpts = out / "checkpoints"
@@ -166,6 +166,11 @@ def test_train_resume_exactly_and_eval_from_a_self_contained_checkpoint(tmp_path
     weights = load_file(ckpt / "model.safetensors")
     assert weights.keys() == straight_weights.keys() and all(torch.equal(weights[k], straight_weights[k])
                                                              for k in weights)
+    # A resumed run can also go on past the steps it was started for.
+    _run([str(BIN / "lerobot-train"), "--resume=true",
+          f"--config_path={ckpts / 'last' / 'pretrained_model' / 'train_config.json'}", "--steps=6"], tmp_path)
+    ckpt = ckpts / "000006" / "pretrained_model"
+    assert json.loads((ckpts / "000006" / "training_state" / "training_step.json").read_text())["step"] == 6
 
     # The eval machine has only the checkpoint directory: no Qwen dir, no V-JEPA file, no dataset.
     deployed = tmp_path / "deployed"
