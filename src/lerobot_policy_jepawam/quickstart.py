@@ -45,7 +45,8 @@ class Plan:
     batch_size: int = 32
     eval_episodes: int = 20  # per task
     seed: int = 1
-    # The stand-in V-JEPA: "pretrained" (shipped with the package; reach 74 % against 42 % with "random") or "random".
+    # The stand-in V-JEPA: "pretrained" (shipped with the package) or "random"; on reach with 8 flow draws they tie
+    # (90 and 88 %, README), with one draw the pretrained one led (74 against 42 %).
     encoder: str = "pretrained"
     # More `--policy.*` flags for jepawam-cache and lerobot-train, e.g. an ablation row's
     # (--policy.transition_loss_weight=0 is the paper's "V-JEPA only").
