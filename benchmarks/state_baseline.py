@@ -1,11 +1,11 @@
 """What a state-only regressor does with the privileged state, under LeRobot 0.6.1's statistics and under ours.
 
     jepawam-demos --env.task=push --num_episodes=300 --env.image_size=16 --no-video --env.privileged_state --root=DIR
-    PYTHONPATH=src python benchmarks/state_baseline.py --root=DIR --episodes=30
+    PYTHONPATH=src python benchmarks/state_baseline.py --root=DIR --episodes=30   # --task=pick_place likewise
 
 A 2-layer MLP (256 wide, Adam, 3,000 steps of 256 frames) maps the normalised 16-D state (the block's and the
 target's true positions appended) to the normalised action, fitted on nine episodes in ten; the tenth are held
-out. It is rolled out on push for `--episodes` seeds from 1000, with and without the clamp of the state to
+out. It is rolled out on `--task` for `--episodes` seeds from 1000, with and without the clamp of the state to
 [-1, 1]. A ridge fit on the same frames (what `jepawam-fit-check` uses) is reported beside it. The block and the
 target are constant within an episode, which is where LeRobot's per-episode averages collapse.
 """
@@ -20,6 +20,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_jepawam.dataset_statistics import global_statistics, lerobot_statistics, normalise, read_frames
 from lerobot_policy_jepawam.fit_check import ridge_fit, ridge_predict
+from lerobot_policy_jepawam.sim.config import TASK_NAMES
 from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv
 
 
@@ -42,8 +43,8 @@ def fit_mlp(x: np.ndarray, y: np.ndarray, steps: int = 3000) -> torch.nn.Module:
     return net
 
 
-def push_successes(net: torch.nn.Module, stats: dict, clamp: bool, episodes: int) -> int:
-    env = FetchLanguageEnv("push", image_size=16, privileged_state=True)
+def successes(net: torch.nn.Module, stats: dict, clamp: bool, task: str, episodes: int) -> int:
+    env = FetchLanguageEnv(task, image_size=16, privileged_state=True)
     wins = 0
     for i in range(episodes):
         obs, _ = env.reset(seed=1000 + i)
@@ -65,11 +66,12 @@ def push_successes(net: torch.nn.Module, stats: dict, clamp: bool, episodes: int
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, required=True)
+    parser.add_argument("--task", default="push", choices=TASK_NAMES, help="the task the demonstrations are of")
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.manual_seed(args.seed)
-    meta = LeRobotDatasetMetadata("local/push_privileged", root=args.root)
+    meta = LeRobotDatasetMetadata(f"local/{args.task}_privileged", root=args.root)
     frames = read_frames(args.root, meta.features, [OBS_STATE, ACTION, "episode_index"])
     test = frames["episode_index"][:, 0] % 10 == 9
     print(f"{meta.total_episodes} episodes, {meta.total_frames} frames, {test.sum()} held out")
@@ -82,10 +84,10 @@ def main() -> None:
             net = fit_mlp(x[~test], y[~test])
             with torch.no_grad():
                 mlp = np.mean((net(torch.tensor(x[test], dtype=torch.float32)).numpy() - y[test]) ** 2)
-            wins = push_successes(net, stats, clamp, args.episodes)
+            wins = successes(net, stats, clamp, args.task, args.episodes)
             print(f"{name:13s} clamp={clamp!s:5s} largest |state| {np.abs(x).max():8.3g}  held-out MSE: mean action "
                   f"{np.mean((y[~test].mean(0) - y[test]) ** 2):.3f}, ridge {ridge:.3f}, MLP {mlp:.3g}  "
-                  f"| MLP push {wins}/{args.episodes}")
+                  f"| MLP {args.task} {wins}/{args.episodes}")
 
 
 if __name__ == "__main__":
