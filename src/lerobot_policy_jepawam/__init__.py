@@ -5,7 +5,8 @@ and the env `jepawam_fetch`. Model and simulator code load on demand.
 The processor modules are imported too: their registered steps must be known before a saved
 pipeline (lerobot-eval, resume) is loaded, and it costs nothing more than the pi05 modules that
 `lerobot.policies` imports anyway. So is the gripper step of policies imported from the authors' release.
-LeRobot's LIBERO env is adapted to the offline LIBERO package, if installed, when LeRobot first imports it."""
+LeRobot's LIBERO env is adapted to the offline LIBERO package, if installed, when LeRobot first imports it, and
+its datasets read an action chunk from the action column alone (`delta_queries`; the values are the same)."""
 
 import warnings
 
@@ -13,7 +14,7 @@ import warnings
 # LeRobot's own CLIs PEFT is imported before this plugin; this quiets the notice in the package's own CLIs.
 warnings.filterwarnings("ignore", message=r"Support for Transformers < 5\.6", category=FutureWarning)
 
-from . import libero_offline
+from . import delta_queries, libero_offline
 from .configuration_jepawam import JepaWamConfig
 from .configuration_pi05jepa import PI05JepaConfig
 from .processor_jepawam import ClampStateStep
@@ -21,6 +22,7 @@ from .processor_pi05jepa import Pi05JepaSplitFutureFrameStep
 from .release_processor import ReleaseGripperStep
 from .sim.config import JepaWamFetchEnvConfig
 
+delta_queries.install()
 libero_offline.install()
 
 __all__ = ["ClampStateStep", "JepaWamConfig", "JepaWamFetchEnvConfig", "PI05JepaConfig", "Pi05JepaSplitFutureFrameStep",

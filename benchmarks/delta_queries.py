@@ -1,0 +1,122 @@
+"""The action chunk read from its column (`delta_queries`) against LeRobot 0.6.1's whole-row read, on a quickstart's
+own dataset and training run.
+
+    PYTHONPATH=src python benchmarks/delta_queries.py --quickstart outputs/quickstart --repeats 3 --train_steps 100
+
+Per sample: `LeRobotDataset.__getitem__` with the policy's action chunk, over the same 200 samples under each read,
+alternating, `--repeats` times; the images each read decodes are counted. Per training step: the quickstart's own
+`lerobot-train` (feature cache, batch 32, one DataLoader worker) for `--train_steps` steps under each read,
+alternating, `--repeats` times; a step is its logged update time plus its wait for data, averaged over the log
+windows after the first.
+"""
+
+import argparse
+import random
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from unittest import mock
+
+import torch
+from datasets.features import Image
+from lerobot.datasets.dataset_reader import DatasetReader
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION
+
+from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
+from lerobot_policy_jepawam.delta_queries import LEROBOT_QUERY, query_columns
+
+REPO_ID = "local/jepawam_fetch"
+BIN = Path(sys.executable).parent
+# lerobot-train with LeRobot's own read put back, for the "released" rows.
+TRAIN_RELEASED = """from lerobot.datasets.dataset_reader import DatasetReader
+from lerobot_policy_jepawam.delta_queries import LEROBOT_QUERY
+DatasetReader._query_hf_dataset = LEROBOT_QUERY
+from lerobot.scripts.lerobot_train import main
+main()
+"""
+
+
+def time_samples(dataset: LeRobotDataset, indices: list[int], query) -> tuple[float, float]:
+    """ms per sample and images decoded per sample under `query`."""
+    with (mock.patch.object(DatasetReader, "_query_hf_dataset", query),
+          mock.patch.object(Image, "decode_example", autospec=True, side_effect=Image.decode_example) as decode):
+        start = time.perf_counter()
+        for i in indices:
+            dataset[i]
+        elapsed = time.perf_counter() - start
+    return elapsed / len(indices) * 1e3, decode.call_count / len(indices)
+
+
+def train_step_seconds(quickstart: Path, steps: int, released: bool, workdir: Path) -> float:
+    backbones = quickstart / "backbones"
+    flags = ["--policy.type=jepa_wam", "--policy.preset=tiny", "--policy.device=cpu", "--policy.push_to_hub=false",
+             f"--policy.qwen_model={backbones / 'qwen'}", f"--policy.vjepa_checkpoint={backbones / 'vjepa2_1_tiny.pt'}",
+             f"--dataset.repo_id={REPO_ID}", f"--dataset.root={quickstart / 'data'}", "--dataset.video_backend=pyav",
+             f"--policy.feature_cache={quickstart / 'features'}", f"--steps={steps}", "--batch_size=32",
+             "--save_checkpoint=false", "--log_freq=25", "--num_workers=1", "--seed=1",
+             "--wandb.enable=false", f"--output_dir={tempfile.mkdtemp(dir=workdir)}/train"]
+    command = ([sys.executable, "-c", TRAIN_RELEASED, *flags] if released
+               else [str(BIN / "lerobot-train"), *flags])
+    log = subprocess.run(command, capture_output=True, text=True, check=True).stderr
+    windows = [float(u) + float(d) for u, d in re.findall(r"updt_s:([\d.]+) data_s:([\d.]+)", log)]
+    if len(windows) < 2:
+        raise SystemExit(f"--train_steps={steps} logs {len(windows)} windows of 25 steps; at least 2 are needed")
+    return statistics.mean(windows[1:])
+
+
+def cpu_flags() -> str:
+    cpuinfo = Path("/proc/cpuinfo")
+    flags = set(cpuinfo.read_text().split()) if cpuinfo.exists() else set()
+    return ", ".join(f"{flag} {'yes' if flag in flags else 'no'}" for flag in ("amx_bf16", "avx512_bf16"))
+
+
+def summary(values: list[float]) -> str:
+    return f"{statistics.median(values):.3g} ({min(values):.3g}-{max(values):.3g})"
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quickstart", type=Path, required=True, help="a jepawam-quickstart --output_dir")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--samples", type=int, default=200)
+    parser.add_argument("--train_steps", type=int, default=0, help="0: per sample only")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)  # as in a DataLoader worker
+    print(f"CPU: {cpu_flags()}; torch {torch.__version__}")
+    chunk = JepaWamConfig(preset="tiny", device="cpu").chunk_size
+    dataset = LeRobotDataset(REPO_ID, root=args.quickstart / "data", video_backend="pyav")
+    dataset = LeRobotDataset(REPO_ID, root=args.quickstart / "data", video_backend="pyav",
+                             delta_timestamps={ACTION: [i / dataset.fps for i in range(chunk)]})
+    indices = random.Random(0).sample(range(len(dataset)), args.samples)
+    reads = {"released": LEROBOT_QUERY, "column": query_columns}
+    per_sample = {name: [] for name in reads}
+    decoded = {}
+    for _ in range(args.repeats):
+        for name, query in reads.items():
+            ms, decoded[name] = time_samples(dataset, indices, query)
+            per_sample[name].append(ms)
+    print(f"{len(dataset.meta.camera_keys)} cameras, action chunk {chunk}, {args.samples} samples x {args.repeats}")
+    for name in reads:
+        print(f"  {name:9s} {summary(per_sample[name])} ms per sample, {decoded[name]:.0f} images decoded")
+    ratio = [c / r for c, r in zip(per_sample["column"], per_sample["released"], strict=True)]
+    print(f"  column / released: {summary(ratio)}")
+    if args.train_steps:
+        steps = {name: [] for name in reads}
+        with tempfile.TemporaryDirectory() as workdir:
+            for _ in range(args.repeats):
+                for name in reads:
+                    steps[name].append(train_step_seconds(args.quickstart, args.train_steps, name == "released",
+                                                          Path(workdir)))
+                    print(f"  lerobot-train, {name}: {steps[name][-1]:.3f} s per step", flush=True)
+        ratio = [c / r for c, r in zip(steps["column"], steps["released"], strict=True)]
+        print(f"lerobot-train step (batch 32, 2 threads): released {summary(steps['released'])} s, "
+              f"column {summary(steps['column'])} s, column / released {summary(ratio)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,45 @@
+"""A sample's action chunk is read from the action column alone, with the values of LeRobot 0.6.1's own query."""
+
+from unittest import mock
+
+import pytest
+import torch
+from conftest import CAMERAS, write_dataset
+from datasets.features import Image
+from lerobot.datasets.dataset_reader import DatasetReader
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION
+
+from lerobot_policy_jepawam import delta_queries
+
+CHUNK = 4
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("delta") / "data", episodes=3, length=6)
+
+
+def samples(root, episodes=None) -> tuple[list[dict], int]:
+    """Every sample of the dataset (chunks running past an episode's end included) and the images decoded."""
+    dataset = LeRobotDataset("local/jepawam_toy", root=root, episodes=episodes,
+                             delta_timestamps={ACTION: [i / 10 for i in range(CHUNK)]})
+    with mock.patch.object(Image, "decode_example", autospec=True, side_effect=Image.decode_example) as decode:
+        items = [dataset[i] for i in range(len(dataset))]
+    return items, decode.call_count
+
+
+@pytest.mark.parametrize("episodes", [None, [1, 2]])  # [1, 2]: absolute frame indices differ from the rows'
+def test_chunk_read_from_its_column_gives_lerobots_values(root, episodes):
+    assert DatasetReader._query_hf_dataset is delta_queries.query_columns  # installed by importing the plugin
+    ours, decoded = samples(root, episodes)
+    with mock.patch.object(DatasetReader, "_query_hf_dataset", delta_queries.LEROBOT_QUERY):
+        theirs, decoded_by_lerobot = samples(root, episodes)
+    assert len(ours) == len(theirs) == 6 * (3 if episodes is None else 2)
+    for a, b in zip(ours, theirs, strict=True):
+        assert a.keys() == b.keys()
+        for key, value in a.items():
+            assert torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key], key
+    assert any(a[f"{ACTION}_is_pad"].any() for a in ours)  # chunks padded at an episode's end were compared too
+    assert decoded == len(ours) * len(CAMERAS)  # the sample's own frame only
+    assert decoded_by_lerobot == len(ours) * len(CAMERAS) * (1 + CHUNK)
