@@ -1,5 +1,8 @@
 """A sample's action chunk is read from the action column alone, with the values of LeRobot 0.6.1's own query."""
 
+import subprocess
+import sys
+from multiprocessing.reduction import ForkingPickler
 from unittest import mock
 
 import pytest
@@ -43,3 +46,22 @@ def test_chunk_read_from_its_column_gives_lerobots_values(root, episodes):
     assert any(a[f"{ACTION}_is_pad"].any() for a in ours)  # chunks padded at an episode's end were compared too
     assert decoded == len(ours) * len(CAMERAS)  # the sample's own frame only
     assert decoded_by_lerobot == len(ours) * len(CAMERAS) * (1 + CHUNK)
+
+
+def test_a_spawned_worker_reads_from_the_column_too(root, tmp_path):
+    # lerobot-train spawns its DataLoader workers, and a spawned worker imports no plugin: the pickled dataset must
+    # bring the column read with it.
+    dataset = LeRobotDataset("local/jepawam_toy", root=root, delta_timestamps={ACTION: [i / 10 for i in range(CHUNK)]})
+    dataset[0]  # the main process's column views stay behind
+    (tmp_path / "dataset.pkl").write_bytes(bytes(ForkingPickler.dumps(dataset)))
+    worker = f"""
+import pickle, sys
+from lerobot.datasets.dataset_reader import DatasetReader
+assert "lerobot_policy_jepawam" not in sys.modules
+dataset = pickle.loads(open({str(tmp_path / "dataset.pkl")!r}, "rb").read())
+assert not hasattr(dataset.reader, "_column_views")
+print(DatasetReader._query_hf_dataset.__module__, dataset[3]["{ACTION}"].tolist())
+"""
+    out = subprocess.run([sys.executable, "-c", worker], capture_output=True, text=True, check=True).stdout.split(" ", 1)
+    assert out[0] == "lerobot_policy_jepawam.delta_queries"
+    assert out[1].strip() == str(dataset[3][ACTION].tolist())

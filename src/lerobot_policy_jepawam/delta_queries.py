@@ -8,7 +8,13 @@ parquet files, as `jepawam-demos` stores them, each delta query (the `chunk_size
 chunk_size × cameras images and throws them away: 16 of a quickstart sample's 18 image decodes. Upstream fixed this
 after 0.6.1 (huggingface/lerobot#4314) as here: each key is read through a single-column view (`select_columns`, a
 schema projection that keeps the transform, which works column by column), so every value is the same.
+
+`lerobot-train` starts its DataLoader workers by spawning (its `dataloader_multiprocessing_context`), and a spawned
+worker imports no plugin. So a reader is pickled as a call to this module's `_restore`: unpickling it in the worker
+imports the package, which installs the column read there too.
 """
+
+import copyreg
 
 import torch
 from lerobot.datasets.dataset_reader import DatasetReader
@@ -33,5 +39,16 @@ def query_columns(reader: DatasetReader, query_indices: dict[str, list[int]]) ->
     return result
 
 
+def _restore(state: dict) -> DatasetReader:
+    reader = DatasetReader.__new__(DatasetReader)
+    reader.__dict__.update(state)
+    return reader
+
+
+def _reduce(reader: DatasetReader):
+    return _restore, ({k: v for k, v in reader.__dict__.items() if k != "_column_views"},)
+
+
 def install() -> None:
     DatasetReader._query_hf_dataset = query_columns
+    copyreg.pickle(DatasetReader, _reduce)
