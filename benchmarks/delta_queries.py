@@ -33,9 +33,11 @@ from lerobot_policy_jepawam.delta_queries import LEROBOT_QUERY, query_columns
 REPO_ID = "local/jepawam_fetch"
 BIN = Path(sys.executable).parent
 # lerobot-train with LeRobot's own read put back, for the "released" rows.
-TRAIN_RELEASED = """from lerobot.datasets.dataset_reader import DatasetReader
+TRAIN_RELEASED = """import copyreg
+from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot_policy_jepawam.delta_queries import LEROBOT_QUERY
 DatasetReader._query_hf_dataset = LEROBOT_QUERY
+del copyreg.dispatch_table[DatasetReader]  # so the spawned DataLoader worker keeps LeRobot's read too
 from lerobot.scripts.lerobot_train import main
 main()
 """
