@@ -24,13 +24,13 @@ from unittest import mock
 import torch
 from datasets.features import Image
 from lerobot.datasets.dataset_reader import DatasetReader
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.constants import ACTION
 
 from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.delta_queries import LEROBOT_QUERY, query_columns
+from lerobot_policy_jepawam.quickstart import QWEN_DIR, REPO_ID, VJEPA_FILE
 
-REPO_ID = "local/jepawam_fetch"
 BIN = Path(sys.executable).parent
 # lerobot-train with LeRobot's own read put back, for the "released" rows.
 TRAIN_RELEASED = """import copyreg
@@ -57,7 +57,7 @@ def time_samples(dataset: LeRobotDataset, indices: list[int], query) -> tuple[fl
 def train_step_seconds(quickstart: Path, steps: int, released: bool, workdir: Path) -> float:
     backbones = quickstart / "backbones"
     flags = ["--policy.type=jepa_wam", "--policy.preset=tiny", "--policy.device=cpu", "--policy.push_to_hub=false",
-             f"--policy.qwen_model={backbones / 'qwen'}", f"--policy.vjepa_checkpoint={backbones / 'vjepa2_1_tiny.pt'}",
+             f"--policy.qwen_model={backbones / QWEN_DIR}", f"--policy.vjepa_checkpoint={backbones / VJEPA_FILE}",
              f"--dataset.repo_id={REPO_ID}", f"--dataset.root={quickstart / 'data'}", "--dataset.video_backend=pyav",
              f"--policy.feature_cache={quickstart / 'features'}", f"--steps={steps}", "--batch_size=32",
              "--save_checkpoint=false", "--log_freq=25", "--num_workers=1", "--seed=1",
@@ -91,9 +91,9 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)  # as in a DataLoader worker
     print(f"CPU: {cpu_flags()}; torch {torch.__version__}")
     chunk = JepaWamConfig(preset="tiny", device="cpu").chunk_size
-    dataset = LeRobotDataset(REPO_ID, root=args.quickstart / "data", video_backend="pyav")
+    fps = LeRobotDatasetMetadata(REPO_ID, root=args.quickstart / "data").fps
     dataset = LeRobotDataset(REPO_ID, root=args.quickstart / "data", video_backend="pyav",
-                             delta_timestamps={ACTION: [i / dataset.fps for i in range(chunk)]})
+                             delta_timestamps={ACTION: [i / fps for i in range(chunk)]})
     indices = random.Random(0).sample(range(len(dataset)), args.samples)
     reads = {"released": LEROBOT_QUERY, "column": query_columns}
     per_sample = {name: [] for name in reads}
