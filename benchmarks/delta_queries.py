@@ -29,6 +29,7 @@ from lerobot.utils.constants import ACTION
 
 from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.delta_queries import LEROBOT_QUERY, query_columns
+from lerobot_policy_jepawam.modeling_jepawam import describe_cpu
 from lerobot_policy_jepawam.quickstart import QWEN_DIR, REPO_ID, VJEPA_FILE
 
 BIN = Path(sys.executable).parent
@@ -71,12 +72,6 @@ def train_step_seconds(quickstart: Path, steps: int, released: bool, workdir: Pa
     return statistics.mean(windows[1:])
 
 
-def cpu_flags() -> str:
-    cpuinfo = Path("/proc/cpuinfo")
-    flags = set(cpuinfo.read_text().split()) if cpuinfo.exists() else set()
-    return ", ".join(f"{flag} {'yes' if flag in flags else 'no'}" for flag in ("amx_bf16", "avx512_bf16"))
-
-
 def summary(values: list[float]) -> str:
     return f"{statistics.median(values):.3g} ({min(values):.3g}-{max(values):.3g})"
 
@@ -89,7 +84,7 @@ def main(argv=None) -> None:
     parser.add_argument("--train_steps", type=int, default=0, help="0: per sample only")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # as in a DataLoader worker
-    print(f"CPU: {cpu_flags()}; torch {torch.__version__}")
+    print(f"{describe_cpu()}; torch {torch.__version__}")
     chunk = JepaWamConfig(preset="tiny", device="cpu").chunk_size
     fps = LeRobotDatasetMetadata(REPO_ID, root=args.quickstart / "data").fps
     dataset = LeRobotDataset(REPO_ID, root=args.quickstart / "data", video_backend="pyav",

@@ -616,6 +616,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> None:
+    from lerobot_policy_jepawam.modeling_jepawam import describe_cpu
+
     args = parse_args(argv)
     if args.repeats < 1 or args.warmup < 0:
         sys.exit("--repeats must be at least 1 and --warmup at least 0")
@@ -633,8 +635,8 @@ def main(argv=None) -> None:
             print(f"done: {model}, {views} views, in {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
     summary = add_ratios(rows)
     header = (f"random initialisation{' (TINY models)' if args.tiny else ''}, batch 1, {args.dtype}, "
-              f"torch {torch.__version__},"
-              f" device {args.device}, {torch.get_num_threads()} threads, warmup {args.warmup}, repeats {args.repeats}")
+              f"torch {torch.__version__}, device {args.device}, {torch.get_num_threads()} threads, "
+              f"warmup {args.warmup}, repeats {args.repeats}; {describe_cpu()}")
     print(format_table(header, rows, summary))
     if args.json:
         meta = {"header": header, "torch": torch.__version__, "device": args.device, "dtype": args.dtype,

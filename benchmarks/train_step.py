@@ -142,6 +142,8 @@ def run(size: str, workdir: Path, steps: int, warmup: int, dtype: str) -> dict:
 
 
 def main(argv=None) -> None:
+    from lerobot_policy_jepawam.modeling_jepawam import describe_cpu
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", nargs="+", choices=list(SIZES), default=["quickstart", "full"])
     parser.add_argument("--steps", type=int, default=3)
@@ -155,7 +157,7 @@ def main(argv=None) -> None:
     rows = [run(size, args.workdir, args.steps, args.warmup, args.dtype) for size in args.size]
     print(f"JEPA-WAM training step, random initialisation, CPU, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, computing in {rows[0]['compute_dtype']}; "
-          "target: cached <= 0.6x on the fly")
+          f"target: cached <= 0.6x on the fly; {describe_cpu()}")
     print(f"{'size':<11}{'batch':>6}{'on the fly s':>14}{'cached s':>10}{'ratio':>7}{'GFLOP fly':>11}{'cached':>8}"
           f"{'FLOP ratio':>12}{'samples/s fly':>15}{'cached':>8}{'cache build s/frame':>21}")
     for r in rows:

@@ -256,6 +256,30 @@ def test_half_precision_only_where_native(make_config, monkeypatch):
     assert compute_dtype(make_config(dtype="float32"), "cpu") is None
 
 
+X86_CPUINFO = """processor\t: 0
+flags\t\t: fpu sse avx2 avx512f avx512bw avx512vl avx512dq avx512_vnni
+bogomips\t: 4000.00
+"""
+ARM_CPUINFO = "processor\t: 0\nFeatures\t: fp asimd asimdhp bf16 sve\nCPU part\t: 0xd40\n"
+
+
+def test_half_precision_is_native_only_under_its_cpu_flags(tmp_path, monkeypatch):
+    """Plain AVX-512, where torch's mkldnn check says bf16 is supported and oneDNN emulates it, is not native."""
+    from lerobot_policy_jepawam import modeling_jepawam
+    from lerobot_policy_jepawam.modeling_jepawam import cpu_flags, cpu_has_native
+
+    (tmp_path / "x86").write_text(X86_CPUINFO)
+    (tmp_path / "arm").write_text(ARM_CPUINFO)
+    assert {"avx512f", "avx512_vnni"} <= cpu_flags(tmp_path / "x86") and "4000.00" not in cpu_flags(tmp_path / "x86")
+    assert {"asimdhp", "bf16"} <= cpu_flags(tmp_path / "arm")
+    assert cpu_flags(tmp_path / "absent") == set()
+    for flags, bf16, fp16 in [(cpu_flags(tmp_path / "x86"), False, False), ({"avx512f", "avx512_bf16"}, True, False),
+                              ({"amx_bf16", "amx_fp16"}, True, True), ({"avx512_fp16"}, False, True),
+                              (cpu_flags(tmp_path / "arm"), True, True), (set(), False, False)]:
+        monkeypatch.setattr(modeling_jepawam, "cpu_flags", lambda flags=flags: flags)
+        assert (cpu_has_native(torch.bfloat16), cpu_has_native(torch.float16)) == (bf16, fp16), flags
+
+
 def test_bf16_policy_holds_frozen_weights_in_bf16_without_changing_a_result(make_config, monkeypatch, tmp_path):
     from lerobot_policy_jepawam import modeling_jepawam
     from lerobot_policy_jepawam.feature_cache import encoder_fingerprint

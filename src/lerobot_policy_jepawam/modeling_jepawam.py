@@ -110,14 +110,32 @@ class JepaWamModel(nn.Module):
         return self.action_expert.sample(c_t, state, noise, c_mask, guidance)
 
 
+# The CPU flags of hardware half-precision matmuls: x86's AMX and AVX-512 extensions, Arm's BF16 and FP16. torch's
+# own check (`torch.ops.mkldnn._is_mkldnn_bf16_supported`) says yes on any AVX-512 CPU, where oneDNN emulates bf16.
+NATIVE_CPU_FLAGS = {torch.bfloat16: ("amx_bf16", "avx512_bf16", "bf16"),
+                    torch.float16: ("amx_fp16", "avx512_fp16", "asimdhp")}
+
+
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> set[str]:
+    """The CPU's feature flags as Linux lists them (x86 `flags`, Arm `Features`); empty where it does not."""
+    try:
+        lines = cpuinfo.read_text().splitlines()
+    except OSError:
+        return set()
+    return {flag for line in lines if line.startswith(("flags", "Features")) for flag in line.partition(":")[2].split()}
+
+
 def cpu_has_native(dtype: torch.dtype) -> bool:
-    """Whether this CPU multiplies `dtype` matrices in hardware (AMX, AVX-512 BF16/FP16): there they run several
-    times faster than fp32; elsewhere emulated half precision is slower than fp32."""
-    if not torch.backends.mkldnn.is_available():
-        return False
-    if dtype == torch.bfloat16:
-        return torch.ops.mkldnn._is_mkldnn_bf16_supported()
-    return torch.ops.mkldnn._is_mkldnn_fp16_supported()
+    """Whether this CPU multiplies `dtype` matrices in hardware: there they run several times faster than fp32;
+    elsewhere emulated half precision is slower than fp32 (`benchmarks/half_precision.py` measures both)."""
+    return not cpu_flags().isdisjoint(NATIVE_CPU_FLAGS[dtype])
+
+
+def describe_cpu() -> str:
+    """One line for a benchmark's header: the half-precision flags present and what the policy makes of them."""
+    flags = cpu_flags()
+    present = ", ".join(f"{f} {'yes' if f in flags else 'no'}" for f in ("amx_bf16", "avx512_bf16"))
+    return f"CPU {present}: bf16 {'native' if cpu_has_native(torch.bfloat16) else 'emulated, so the policy runs fp32'}"
 
 
 def compute_dtype(config: JepaWamConfig, device_type: str) -> torch.dtype | None:
