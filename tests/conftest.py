@@ -15,7 +15,11 @@ from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.tiny import write_tiny_qwen, write_tiny_vjepa
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-torch.set_num_threads(2)
+# pytest-xdist's workers (README's `-n 2`) share the cores, and so do the CLIs they start, which inherit
+# OMP_NUM_THREADS: oversubscribed OpenMP threads spin and slow every process on the machine several-fold.
+THREADS = max(1, min(2, len(os.sched_getaffinity(0)) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
+torch.set_num_threads(THREADS)
+os.environ["OMP_NUM_THREADS"] = str(THREADS)
 
 CAMERAS = ["observation.images.front", "observation.images.wrist"]
 TASKS = ["pick up the red block", "push the block to the green target and then stop"]

@@ -17,7 +17,7 @@ ROWS = ["jepa_wam", "jepa_wam.trainable", "pi05", "vla_jepa", *PARTS]
 
 
 def _run(cmd: list[str], timeout: int) -> str:
-    env = os.environ | {"HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "2"}
+    env = os.environ | {"HF_HUB_OFFLINE": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         out, _ = proc.communicate(timeout=timeout)

@@ -32,7 +32,7 @@ SUPPORT = Path(__file__).parent / "support"
 def _run(cmd: list[str], cwd: Path, timeout: int = 600, on_failure=lambda: "") -> str:
     pythonpath = os.pathsep.join(filter(None, [str(SUPPORT), os.environ.get("PYTHONPATH")]))
     env = os.environ | {"PYTHONPATH": pythonpath, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled",
-                        "OMP_NUM_THREADS": "2", "GLOO_SOCKET_IFNAME": "lo"}
+                        "GLOO_SOCKET_IFNAME": "lo"}
     # Output goes to files, not pipes: a rank that outlives a kill would otherwise hold the pipe open forever.
     out, err = cwd / f"{Path(cmd[0]).name}.stdout", cwd / f"{Path(cmd[0]).name}.stderr"
     with out.open("w") as stdout, err.open("w") as stderr:
