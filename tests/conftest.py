@@ -17,7 +17,8 @@ from lerobot_policy_jepawam.tiny import write_tiny_qwen, write_tiny_vjepa
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 # pytest-xdist's workers (README's `-n 2`) share the cores, and so do the CLIs they start, which inherit
 # OMP_NUM_THREADS: oversubscribed OpenMP threads spin and slow every process on the machine several-fold.
-THREADS = max(1, min(2, len(os.sched_getaffinity(0)) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
+CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1  # Linux: cpuset
+THREADS = max(1, min(2, CORES // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
 torch.set_num_threads(THREADS)
 os.environ["OMP_NUM_THREADS"] = str(THREADS)
 
