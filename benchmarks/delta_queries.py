@@ -26,6 +26,7 @@ from datasets.features import Image
 from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.constants import ACTION
+from spread import spread
 
 from lerobot_policy_jepawam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.delta_queries import LEROBOT_QUERY, query_columns
@@ -72,10 +73,6 @@ def train_step_seconds(quickstart: Path, steps: int, released: bool, workdir: Pa
     return statistics.mean(windows[1:])
 
 
-def summary(values: list[float]) -> str:
-    return f"{statistics.median(values):.3g} ({min(values):.3g}-{max(values):.3g})"
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quickstart", type=Path, required=True, help="a jepawam-quickstart --output_dir")
@@ -99,9 +96,9 @@ def main(argv=None) -> None:
             per_sample[name].append(ms)
     print(f"{len(dataset.meta.camera_keys)} cameras, action chunk {chunk}, {args.samples} samples x {args.repeats}")
     for name in reads:
-        print(f"  {name:9s} {summary(per_sample[name])} ms per sample, {decoded[name]:.0f} images decoded")
+        print(f"  {name:9s} {spread(per_sample[name])} ms per sample, {decoded[name]:.0f} images decoded")
     ratio = [c / r for c, r in zip(per_sample["column"], per_sample["released"], strict=True)]
-    print(f"  column / released: {summary(ratio)}")
+    print(f"  column / released: {spread(ratio)}")
     if args.train_steps:
         steps = {name: [] for name in reads}
         with tempfile.TemporaryDirectory() as workdir:
@@ -111,8 +108,8 @@ def main(argv=None) -> None:
                                                           Path(workdir)))
                     print(f"  lerobot-train, {name}: {steps[name][-1]:.3f} s per step", flush=True)
         ratio = [c / r for c, r in zip(steps["column"], steps["released"], strict=True)]
-        print(f"lerobot-train step (batch 32, 2 threads): released {summary(steps['released'])} s, "
-              f"column {summary(steps['column'])} s, column / released {summary(ratio)}")
+        print(f"lerobot-train step (batch 32, 2 threads): released {spread(steps['released'])} s, "
+              f"column {spread(steps['column'])} s, column / released {spread(ratio)}")
 
 
 if __name__ == "__main__":

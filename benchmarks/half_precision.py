@@ -9,10 +9,10 @@ beside what `modeling_jepawam.cpu_has_native` decides for this CPU.
 """
 
 import argparse
-import statistics
 import time
 
 import torch
+from spread import spread
 from torch import nn
 
 from lerobot_policy_jepawam.modeling_jepawam import describe_cpu
@@ -39,10 +39,6 @@ def variants(tokens: int, d_in: int, d_out: int) -> dict:
             return layer(x)
 
     return {"fp32": lambda: layer(x), "bf16 autocast": autocast, "bf16 weights": lambda: held(x_bf16)}
-
-
-def spread(values: list[float]) -> str:
-    return f"{statistics.median(values):.3g} ({min(values):.3g}-{max(values):.3g})"
 
 
 def main(argv=None) -> None:

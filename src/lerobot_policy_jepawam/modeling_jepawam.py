@@ -17,6 +17,7 @@ import logging
 import sys
 from collections import deque
 from contextlib import contextmanager, nullcontext, suppress
+from functools import cache
 from pathlib import Path
 from typing import Unpack
 
@@ -116,13 +117,15 @@ NATIVE_CPU_FLAGS = {torch.bfloat16: ("amx_bf16", "avx512_bf16", "bf16"),
                     torch.float16: ("amx_fp16", "avx512_fp16", "asimdhp")}
 
 
-def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> set[str]:
+@cache
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
     """The CPU's feature flags as Linux lists them (x86 `flags`, Arm `Features`); empty where it does not."""
     try:
         lines = cpuinfo.read_text().splitlines()
     except OSError:
-        return set()
-    return {flag for line in lines if line.startswith(("flags", "Features")) for flag in line.partition(":")[2].split()}
+        return frozenset()
+    return frozenset(flag for line in lines if line.startswith(("flags", "Features"))
+                     for flag in line.partition(":")[2].split())
 
 
 def cpu_has_native(dtype: torch.dtype) -> bool:
@@ -134,7 +137,7 @@ def cpu_has_native(dtype: torch.dtype) -> bool:
 def describe_cpu() -> str:
     """One line for a benchmark's header: the half-precision flags present and what the policy makes of them."""
     flags = cpu_flags()
-    present = ", ".join(f"{f} {'yes' if f in flags else 'no'}" for f in ("amx_bf16", "avx512_bf16"))
+    present = ", ".join(f"{f} {'yes' if f in flags else 'no'}" for f in NATIVE_CPU_FLAGS[torch.bfloat16])
     return f"CPU {present}: bf16 {'native' if cpu_has_native(torch.bfloat16) else 'emulated, so the policy runs fp32'}"
 
 
