@@ -510,7 +510,7 @@ def run_task(task: dict) -> dict:
 def _child(conn, task: dict) -> None:
     try:
         conn.send(run_task(task))
-    except Exception as err:  # noqa: BLE001 -- any failure becomes the row's "unavailable: ..." reason
+    except Exception as err:  # any failure becomes the row's "unavailable: ..." reason
         conn.send({"error": f"{type(err).__name__}: {err}"[:300]})
     finally:
         conn.close()

@@ -236,7 +236,8 @@ def test_quickstart_smoke_runs_end_to_end(tmp_path, capsys):
     assert FeatureCache(out / "features").meta["contents"] == ["current", "target"]
     assert min(float(x) for x in re.findall(r"transition_loss:([0-9.]+)", (out / "train.log").read_text())) > 0
     for checkpoint in (out / "train" / "checkpoints" / "last", out / "untrained"):
-        assert json.loads((checkpoint / "pretrained_model" / "config.json").read_text())["transition_target"] == "future"
+        saved = json.loads((checkpoint / "pretrained_model" / "config.json").read_text())
+        assert saved["transition_target"] == "future"
     encoder = build_encoder("vit_tiny_96")
     load_pretrained(encoder, str(PRETRAINED_ENCODER))
     assert results["encoder"] == {"source": "pretrained", "sha256": encoder_fingerprint(encoder)}

@@ -62,6 +62,7 @@ dataset = pickle.loads(open({str(tmp_path / "dataset.pkl")!r}, "rb").read())
 assert not hasattr(dataset.reader, "_column_views")
 print(DatasetReader._query_hf_dataset.__module__, dataset[3]["{ACTION}"].tolist())
 """
-    out = subprocess.run([sys.executable, "-c", worker], capture_output=True, text=True, check=True).stdout.split(" ", 1)
+    out = subprocess.run([sys.executable, "-c", worker], capture_output=True, text=True,
+                         check=True).stdout.split(" ", 1)
     assert out[0] == "lerobot_policy_jepawam.delta_queries"
     assert out[1].strip() == str(dataset[3][ACTION].tolist())

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from conftest import CAMERAS as _  # noqa: F401  (shared fixtures)
 
 from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, STATE_DIM, TASK_NAMES, JepaWamFetchEnvConfig
 from lerobot_policy_jepawam.sim.experts import expert_action

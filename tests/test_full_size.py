@@ -30,7 +30,8 @@ def config():
 
 def test_paper_defaults(config):
     assert (config.chunk_size, config.future_offset, config.transition_loss_weight) == (8, 31, 0.5)
-    assert (config.lora_rank, config.lora_alpha, config.lora_dropout, config.num_action_placeholders) == (32, 64, 0.1, 64)
+    lora = (config.lora_rank, config.lora_alpha, config.lora_dropout)
+    assert (*lora, config.num_action_placeholders) == (32, 64, 0.1, 64)
     assert (config.num_inference_steps, config.action_expert_layers, config.num_future_tokens) == (4, 16, 32)
     assert len(config.camera_keys) == 2 and config.image_size == 384
 

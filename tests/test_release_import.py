@@ -11,14 +11,14 @@ from types import SimpleNamespace
 
 import pytest
 import torch
+from conftest import write_dataset
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
-from conftest import write_dataset
-from test_cli import BIN, _run
 from lerobot.utils.constants import OBS_STATE
 from peft import LoraConfig, get_peft_model
 from safetensors.torch import load_file
+from test_cli import BIN, _run
 from transformers import AutoConfig, AutoTokenizer, Qwen2Config, Qwen2ForCausalLM
 
 from lerobot_policy_jepawam import release_import

@@ -19,7 +19,7 @@ from lerobot_policy_jepawam.processor_jepawam import make_jepa_wam_pre_post_proc
 from lerobot_policy_jepawam.representation import encode_current
 
 sys.path.insert(0, str(Path(__file__).parent / "support"))
-from sim_robot import FetchSimRobot  # noqa: E402
+from sim_robot import FetchSimRobot
 
 PREDICTIONS = ["velocity", "x"]
 CHUNK, HORIZON, DELAY = 8, 6, 2

@@ -13,7 +13,8 @@ def write_prismatic_checkpoint(path, qwen_dir, visual_dim=64, vocab=320):
     llm = Qwen2ForCausalLM(AutoConfig.from_pretrained(qwen_dir))
     llm.resize_token_embeddings(vocab)  # Prismatic trims/pads the table to len(tokenizer) rounded to 64
     hidden = llm.config.hidden_size
-    projector = torch.nn.Sequential(torch.nn.Linear(visual_dim, hidden), torch.nn.GELU(), torch.nn.Linear(hidden, hidden))
+    projector = torch.nn.Sequential(torch.nn.Linear(visual_dim, hidden), torch.nn.GELU(),
+                                    torch.nn.Linear(hidden, hidden))
     torch.save({"model": {
         "projector": {f"projector.{k}": v for k, v in projector.state_dict().items()},
         "llm_backbone": {f"llm.{k}": v for k, v in llm.state_dict().items()},

@@ -281,11 +281,13 @@ class JepaWamPolicy(RealTimeChunking, PreTrainedPolicy):
             images, future = camera_frames(self.config, batch)
             if with_target and future is None:
                 raise ValueError(f"training with `transition_loss_weight` > 0 needs each camera as (B, 2, 3, H, W): "
-                                 f"frames t and t+δ from `observation_delta_indices` = [0, {self.config.future_offset}]")
+                                 f"frames t and t+δ from `observation_delta_indices` = "
+                                 f"[0, {self.config.future_offset}]")
             z_t, target = self.model.encode(images, future if with_target else None)
         actions = batch[ACTION]
         if actions.shape[-1] != self.config.action_dim:
-            raise ValueError(f"`{ACTION}` has {actions.shape[-1]} dims, the policy was built for {self.config.action_dim}")
+            raise ValueError(f"`{ACTION}` has {actions.shape[-1]} dims, the policy was built for "
+                             f"{self.config.action_dim}")
         losses = self.model(z_t, target, self._state(batch), self._tasks(batch, len(z_t)), actions,
                             batch.get("action_is_pad"))
         loss = losses["action_loss"] + self.config.transition_loss_weight * losses.get("transition_loss", 0.0)

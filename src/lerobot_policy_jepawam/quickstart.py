@@ -249,7 +249,8 @@ def run(out: Path, plan: Plan) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="Any other --policy.<field>=<value> goes to jepawam-cache and lerobot-train.")
+                                     epilog="Any other --policy.<field>=<value> goes to jepawam-cache and "
+                                            "lerobot-train.")
     parser.add_argument("--output_dir", type=Path, default=Path("outputs/quickstart"))
     parser.add_argument("--smoke", action="store_true", help="2 demos per task, 3 steps, 2 eval episodes (CI)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --output_dir")

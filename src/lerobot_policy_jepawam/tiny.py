@@ -93,7 +93,8 @@ def tiny_pi05() -> Iterator[None]:
         return model
 
     # The two configs `PaliGemmaWithExpertModel` looks up (copying transformers' lazy mapping would import all 500).
-    mapping = {"paligemma": lambda: PaliGemmaConfig(vision_config=dict(TINY_SIGLIP)), "gemma": original_mapping["gemma"]}
+    mapping = {"paligemma": lambda: PaliGemmaConfig(vision_config=dict(TINY_SIGLIP)),
+               "gemma": original_mapping["gemma"]}
     modeling_pi05.get_gemma_config = lambda variant: {"gemma_2b": vlm, "gemma_300m": expert}[variant]
     modeling_pi05.CONFIG_MAPPING = mapping
     modeling_pi05.PaliGemmaWithExpertModel = build

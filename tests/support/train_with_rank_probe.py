@@ -19,7 +19,7 @@ RANK = int(os.environ.get("RANK", "0"))
 _forward = JepaWamPolicy.forward
 _update = JepaWamPolicy.update
 _logged: list[list[str]] = []
-_stacks = open(os.path.join(PROBE_DIR, f"rank{RANK}.stacks"), "w")  # noqa: SIM115 (open until the process ends)
+_stacks = open(os.path.join(PROBE_DIR, f"rank{RANK}.stacks"), "w")  # open until the process ends
 faulthandler.dump_traceback_later(float(os.environ["JEPAWAM_RANK_DEADLINE_S"]), exit=True, file=_stacks)
 
 

@@ -21,7 +21,8 @@ class ToyEnv(gym.Env):
         self.task = self.task_description = TASK
         self._max_episode_steps = episode_length
         self.observation_space = gym.spaces.Dict({
-            "pixels": gym.spaces.Dict({cam: gym.spaces.Box(0, 255, (SIZE, SIZE, 3), np.uint8) for cam in ("front", "wrist")}),
+            "pixels": gym.spaces.Dict({cam: gym.spaces.Box(0, 255, (SIZE, SIZE, 3), np.uint8)
+                                      for cam in ("front", "wrist")}),
             "agent_pos": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
         })
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
