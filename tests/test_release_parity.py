@@ -87,13 +87,14 @@ def test_lerobot_libero_env_gives_their_observation_and_actions(release):
     assert where["init_state"] == "0"  # LeRobot's first episode of a task starts from the suite's initial state 0
     raw, _ = env.reset(seed=[0])  # their `get_libero_env` seeds with 0
     env.close()
-    for key, theirs in (("image", "agentview_image"), ("image2", "robot0_eye_in_hand_image")):
-        ours, theirs = raw["pixels"][key][0], expected[theirs].numpy()
+    for key, their_key in (("image", "agentview_image"), ("image2", "robot0_eye_in_hand_image")):
+        ours, theirs = raw["pixels"][key][0], expected[their_key].numpy()
         # Headless MuJoCo renders through a software rasteriser whose rounding follows the CPU's vector unit: on
         # a CPU other than the fixture's a few pixels differ by one level (8 of 4096 on an AVX2 EPYC).
         diff = np.abs(ours.astype(int) - theirs.astype(int))
-        assert diff.max() <= 1 and (diff > 0).any(-1).mean() < 0.01, (
-            f"`{key}`: {(diff > 0).any(-1).sum()} pixels differ from their render, by up to {diff.max()} levels")
+        differing = (diff > 0).any(-1)
+        assert diff.max() <= 1 and differing.mean() < 0.01, (
+            f"`{key}`: {differing.sum()} pixels differ from their render, by up to {diff.max()} levels")
         ours[...] = theirs  # so what follows compares the processing of identical pixels
     for key, value in (("eef", "pos"), ("eef", "quat"), ("gripper", "qpos")):
         np.testing.assert_allclose(raw["robot_state"][key][value][0], expected[f"robot0_{key}_{value}"], atol=1e-12)
