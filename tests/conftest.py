@@ -60,6 +60,14 @@ def make_config(backbones):
     return make
 
 
+def assert_render_close(ours: np.ndarray, theirs: np.ndarray, name: str) -> None:
+    """Headless MuJoCo renders through a software rasteriser whose rounding follows the CPU's vector unit: on a CPU
+    other than a fixture's a few pixels differ by one level (8 of LIBERO's 4096 on an AVX2 EPYC against AVX-512)."""
+    diff = np.abs(ours.astype(int) - theirs.astype(int))
+    differing = (diff > 0).any(-1)
+    assert diff.max() <= 1 and differing.mean() < 0.01, (
+        f"`{name}`: {differing.sum()} of {differing.size} pixels differ from the fixture, by up to {diff.max()} levels")
+
 def make_batch(batch_size: int = 2, chunk: int = 4, seed: int = 0, with_future: bool = True) -> dict:
     g = torch.Generator().manual_seed(seed)
     frames = 2 if with_future else 1

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import assert_render_close
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
 from lerobot.envs.factory import make_env, make_env_pre_post_processors
@@ -89,12 +90,7 @@ def test_lerobot_libero_env_gives_their_observation_and_actions(release):
     env.close()
     for key, their_key in (("image", "agentview_image"), ("image2", "robot0_eye_in_hand_image")):
         ours, theirs = raw["pixels"][key][0], expected[their_key].numpy()
-        # Headless MuJoCo renders through a software rasteriser whose rounding follows the CPU's vector unit: on
-        # a CPU other than the fixture's a few pixels differ by one level (8 of 4096 on an AVX2 EPYC).
-        diff = np.abs(ours.astype(int) - theirs.astype(int))
-        differing = (diff > 0).any(-1)
-        assert diff.max() <= 1 and differing.mean() < 0.01, (
-            f"`{key}`: {differing.sum()} pixels differ from their render, by up to {diff.max()} levels")
+        assert_render_close(ours, theirs, key)
         ours[...] = theirs  # so what follows compares the processing of identical pixels
     for key, value in (("eef", "pos"), ("eef", "quat"), ("gripper", "qpos")):
         np.testing.assert_allclose(raw["robot_state"][key][value][0], expected[f"robot0_{key}_{value}"], atol=1e-12)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_overrides
+from conftest import assert_render_close, tiny_overrides
 
 from lerobot_policy_jepawam.sim.config import PERTURBATIONS, JepaWamFetchEnvConfig
 from lerobot_policy_jepawam.sim.fetch_env import TASKS, FetchLanguageEnv
@@ -27,12 +27,18 @@ def _frames(obs) -> np.ndarray:
     return np.stack([obs["pixels"][cam] for cam in ("front", "side")])
 
 
-def test_off_by_default_leaves_observations_bit_identical_to_before_perturbations_existed():
+def test_off_by_default_leaves_observations_as_they_were_before_perturbations_existed():
     sys.path.insert(0, str(ARTIFACTS))
-    from make_fetch_digests import digests
+    from make_fetch_unperturbed import DIGESTS, OUT, digest, observations
 
-    recorded = json.loads((ARTIFACTS / "fetch_unperturbed_digests.json").read_text())["digests"]
-    assert digests() == recorded
+    recorded = dict(np.load(OUT))
+    for task, expected in json.loads(DIGESTS.read_text())["digests"].items():
+        assert digest(recorded, task) == expected, f"{OUT.name} is not what the digests recorded for {task}"
+    for key, ours in observations().items():
+        if ours.dtype == np.uint8:
+            assert_render_close(ours, recorded[key], key)
+        else:  # the simulator state and the instruction: only the rendering may round differently
+            np.testing.assert_array_equal(ours, recorded[key], err_msg=key)
     cfg = JepaWamFetchEnvConfig()
     assert cfg.perturbation is None and cfg.gym_kwargs["perturbation"] is None
     env = FetchLanguageEnv(**cfg.gym_kwargs)
