@@ -68,6 +68,7 @@ def assert_render_close(ours: np.ndarray, theirs: np.ndarray, name: str) -> None
     assert diff.max() <= 1 and differing.mean() < 0.01, (
         f"`{name}`: {differing.sum()} of {differing.size} pixels differ from the fixture, by up to {diff.max()} levels")
 
+
 def make_batch(batch_size: int = 2, chunk: int = 4, seed: int = 0, with_future: bool = True) -> dict:
     g = torch.Generator().manual_seed(seed)
     frames = 2 if with_future else 1
