@@ -34,7 +34,9 @@ def test_off_by_default_leaves_observations_as_they_were_before_perturbations_ex
     recorded = dict(np.load(OUT))
     for task, expected in json.loads(DIGESTS.read_text())["digests"].items():
         assert digest(recorded, task) == expected, f"{OUT.name} is not what the digests recorded for {task}"
-    for key, ours in observations().items():
+    current = observations()
+    assert current.keys() == recorded.keys(), f"the env now observes other keys than {OUT.name} recorded"
+    for key, ours in current.items():
         if ours.dtype == np.uint8:
             assert_render_close(ours, recorded[key], key)
         else:  # the simulator state and the instruction: only the rendering may round differently
