@@ -34,12 +34,10 @@ from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaW
 from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
 
 BIN = Path(sys.executable).parent
-# lerobot-train with LeRobot's own read put back, for the "released" rows.
-TRAIN_RELEASED = """import copyreg
-from lerobot.datasets.dataset_reader import DatasetReader
-from lerobot_policy_jepawam.compat.delta_queries import LEROBOT_QUERY
-DatasetReader._query_hf_dataset = LEROBOT_QUERY
-del copyreg.dispatch_table[DatasetReader]  # so the spawned DataLoader worker keeps LeRobot's read too
+# lerobot-train keeping LeRobot's own read, for the "released" rows: the jepa_wam config installs nothing, so the
+# spawned DataLoader worker, which unpickles the reader as LeRobot pickles it, keeps LeRobot's read too.
+TRAIN_RELEASED = """from lerobot_policy_jepawam.compat import delta_queries
+delta_queries.install = lambda: None
 from lerobot.scripts.lerobot_train import main
 main()
 """
@@ -66,7 +64,10 @@ def train_step_seconds(quickstart: Path, steps: int, released: bool, workdir: Pa
              "--wandb.enable=false", f"--output_dir={tempfile.mkdtemp(dir=workdir)}/train"]
     command = ([sys.executable, "-c", TRAIN_RELEASED, *flags] if released
                else [str(BIN / "lerobot-train"), *flags])
-    log = subprocess.run(command, capture_output=True, text=True, check=True).stderr
+    run = subprocess.run(command, capture_output=True, text=True)
+    if run.returncode:
+        raise SystemExit(f"{' '.join(command)}\n{run.stderr[-4000:]}")
+    log = run.stderr
     windows = [float(u) + float(d) for u, d in re.findall(r"updt_s:([\d.]+) data_s:([\d.]+)", log)]
     if len(windows) < 2:
         raise SystemExit(f"--train_steps={steps} logs {len(windows)} windows of 25 steps; at least 2 are needed")

@@ -7,13 +7,14 @@ from unittest import mock
 
 import pytest
 import torch
-from conftest import CAMERAS, write_dataset
 from datasets.features import Image
+from helpers import CAMERAS, write_dataset
 from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION
 
 from lerobot_policy_jepawam.compat import delta_queries
+from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
 
 CHUNK = 4
 
@@ -34,8 +35,8 @@ def samples(root, episodes=None) -> tuple[list[dict], int]:
 
 @pytest.mark.parametrize("episodes", [None, [1, 2]])  # [1, 2]: absolute frame indices differ from the rows'
 def test_chunk_read_from_its_column_gives_lerobots_values(root, episodes):
-    assert DatasetReader._query_hf_dataset is delta_queries.query_columns  # installed by importing the plugin
-    ours, decoded = samples(root, episodes)
+    with mock.patch.object(DatasetReader, "_query_hf_dataset", delta_queries.query_columns):
+        ours, decoded = samples(root, episodes)
     with mock.patch.object(DatasetReader, "_query_hf_dataset", delta_queries.LEROBOT_QUERY):
         theirs, decoded_by_lerobot = samples(root, episodes)
     assert len(ours) == len(theirs) == 6 * (3 if episodes is None else 2)
@@ -49,8 +50,9 @@ def test_chunk_read_from_its_column_gives_lerobots_values(root, episodes):
 
 
 def test_a_spawned_worker_reads_from_the_column_too(root, tmp_path):
-    # lerobot-train spawns its DataLoader workers, and a spawned worker imports no plugin: the pickled dataset must
+    # lerobot-train spawns its DataLoader workers, and a spawned worker makes no config: the pickled dataset must
     # bring the column read with it.
+    JepaWamConfig(device="cpu")
     dataset = LeRobotDataset("local/jepawam_toy", root=root, delta_timestamps={ACTION: [i / 10 for i in range(CHUNK)]})
     dataset[0]  # the main process's column views stay behind
     (tmp_path / "dataset.pkl").write_bytes(bytes(ForkingPickler.dumps(dataset)))

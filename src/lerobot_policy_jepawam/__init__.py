@@ -1,12 +1,14 @@
 """JEPA-WAM as a LeRobot policy plugin. LeRobot imports this package on every CLI call (its name
 starts with `lerobot_policy_`), so it only registers the configs: the policies `jepa_wam` and `pi05_jepa`
-and the env `jepawam_fetch`. Model and simulator code load on demand.
+and the envs `jepawam_fetch` and `jepawam_metaworld`. Model and simulator code load on demand.
 
 The processor modules are imported too: their registered steps must be known before a saved
 pipeline (lerobot-eval, resume) is loaded, and it costs nothing more than the pi05 modules that
 `lerobot.policies` imports anyway. So is the gripper step of policies imported from the authors' release.
-LeRobot's LIBERO env is adapted to the offline LIBERO package, if installed, when LeRobot first imports it, and
-its datasets read an action chunk from the action column alone (`delta_queries`; the values are the same)."""
+LeRobot's LIBERO env is adapted to the offline LIBERO package, if installed, when LeRobot first imports it
+(`libero_offline`). Nothing else of LeRobot changes for other policies: only a jepa_wam or pi05_jepa run reads an
+action chunk from the action column alone (`delta_queries`, installed when their config is made; the values are the
+same)."""
 
 import warnings
 
@@ -14,16 +16,16 @@ import warnings
 # LeRobot's own CLIs PEFT is imported before this plugin; this quiets the notice in the package's own CLIs.
 warnings.filterwarnings("ignore", message=r"Support for Transformers < 5\.6", category=FutureWarning)
 
-from lerobot_policy_jepawam.compat import delta_queries, libero_offline
+from lerobot_policy_jepawam.compat import libero_offline
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.policies.jepa_wam.processor_jepawam import ClampStateStep
 from lerobot_policy_jepawam.policies.pi05_jepa.configuration_pi05jepa import PI05JepaConfig
 from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import Pi05JepaSplitFutureFrameStep
 from lerobot_policy_jepawam.release.processor import ReleaseGripperStep
 from lerobot_policy_jepawam.sim.config import JepaWamFetchEnvConfig
+from lerobot_policy_jepawam.sim.metaworld import JepaWamMetaworldEnvConfig
 
-delta_queries.install()
 libero_offline.install()
 
-__all__ = ["ClampStateStep", "JepaWamConfig", "JepaWamFetchEnvConfig", "PI05JepaConfig", "Pi05JepaSplitFutureFrameStep",
-           "ReleaseGripperStep"]
+__all__ = ["ClampStateStep", "JepaWamConfig", "JepaWamFetchEnvConfig", "JepaWamMetaworldEnvConfig", "PI05JepaConfig",
+           "Pi05JepaSplitFutureFrameStep", "ReleaseGripperStep"]

@@ -9,9 +9,11 @@ chunk_size × cameras images and throws them away: 16 of a quickstart sample's 1
 after 0.6.1 (huggingface/lerobot#4314) as here: each key is read through a single-column view (`select_columns`, a
 schema projection that keeps the transform, which works column by column), so every value is the same.
 
-`lerobot-train` starts its DataLoader workers by spawning (its `dataloader_multiprocessing_context`), and a spawned
-worker imports no plugin. So a reader is pickled as a call to this module's `_restore`: unpickling it in the worker
-imports the package, which installs the column read there too.
+LeRobot imports this plugin on every CLI call, and other policies' runs must read their datasets as LeRobot does. So
+the column read is installed only when a jepa_wam or pi05_jepa config is made (their `__post_init__`), which LeRobot's
+CLIs and `jepawam-cache` do while parsing the command line, before they make the dataset. `lerobot-train` then starts
+its DataLoader workers by spawning (its `dataloader_multiprocessing_context`), and a spawned worker makes no config:
+so from then on a reader is pickled as a call to `_restore`, which installs the column read in the worker too.
 """
 
 import copyreg
@@ -40,6 +42,7 @@ def query_columns(reader: DatasetReader, query_indices: dict[str, list[int]]) ->
 
 
 def _restore(state: dict) -> DatasetReader:
+    install()
     reader = DatasetReader.__new__(DatasetReader)
     reader.__dict__.update(state)
     return reader
@@ -50,5 +53,6 @@ def _reduce(reader: DatasetReader):
 
 
 def install() -> None:
+    """Read delta queries from their columns in this process and in the DataLoader workers it spawns from now on."""
     DatasetReader._query_hf_dataset = query_columns
     copyreg.pickle(DatasetReader, _reduce)
