@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, STATE_DIM, TASK_NAMES, JepaWamFetchEnvConfig
-from lerobot_policy_jepawam.sim.experts import expert_action
-from lerobot_policy_jepawam.sim.fetch_env import TASKS, FetchLanguageEnv
+from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv
+from lerobot_policy_jepawam.sim.tasks import TASKS, expert_action
 
 
 @pytest.mark.parametrize("task", TASK_NAMES)
@@ -19,7 +19,7 @@ def test_reset_step_render_shapes_and_camera_order(task):
     obs2, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert obs2["agent_pos"].shape == (STATE_DIM,) and isinstance(info["is_success"], bool)
     assert env.render().shape == (64, 64, 3)
-    assert env.task == env.task_description == TASKS[task][1] and env._max_episode_steps == 50
+    assert env.task == env.task_description == TASKS[task].instruction and env._max_episode_steps == 50
     env.close()
 
 
@@ -38,10 +38,10 @@ def test_privileged_state_appends_the_true_block_and_target_positions(task):
 
 
 def test_each_task_has_its_own_instruction_and_all_mixes_them():
-    assert len({instruction for _, instruction in TASKS.values()}) == len(TASKS)
+    assert len({task.instruction for task in TASKS.values()}) == len(TASKS)
     env = FetchLanguageEnv("all", image_size=32)
     seen = {env.reset(seed=s)[1]["task"] for s in range(12)}
-    assert seen == {instruction for _, instruction in TASKS.values()}
+    assert seen == {task.instruction for task in TASKS.values()}
 
 
 def test_the_goal_is_only_in_the_images():
@@ -73,7 +73,7 @@ def test_env_config_builds_vector_envs_per_task():
     vec = envs["push"][0]
     obs, _ = vec.reset(seed=0)
     assert obs["pixels"]["front"].shape == (2, 32, 32, 3)
-    assert list(vec.call("task_description")) == [TASKS["push"][1]] * 2
+    assert list(vec.call("task_description")) == [TASKS["push"].instruction] * 2
     assert cfg.features_map["pixels/side"] == "observation.images.side"
     with pytest.raises(ValueError, match="env.task"):
         JepaWamFetchEnvConfig(task="fly")
@@ -81,9 +81,9 @@ def test_env_config_builds_vector_envs_per_task():
 
 def test_demos_write_a_lerobot_dataset_with_future_frames(tmp_path):
     import torch
+    from helpers import assert_global_quantiles
     from lerobot.datasets.io_utils import load_stats
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from test_statistics import assert_global_quantiles
 
     from lerobot_policy_jepawam.sim.demos import record
 
@@ -93,7 +93,7 @@ def test_demos_write_a_lerobot_dataset_with_future_frames(tmp_path):
     ds = LeRobotDataset("local/fetch", root=tmp_path / "data",
                         delta_timestamps={"observation.images.front": [0, 8 / 25], "action": [0, 1 / 25]})
     assert ds.meta.total_episodes == 3 + round(2 * rates["push"])
-    assert set(ds.meta.tasks.index) == {TASKS["reach"][1], TASKS["push"][1]}
+    assert set(ds.meta.tasks.index) == {TASKS["reach"].instruction, TASKS["push"].instruction}
     last = ds.meta.episodes["dataset_to_index"][0] - 1  # last frame of the first episode
     item = ds[int(last)]
     assert item["observation.images.front"].shape == (2, 3, 32, 32)
@@ -110,3 +110,20 @@ def test_demo_counts_are_one_for_all_tasks_or_one_per_task():
     for bad in ("1,2,3", "0", "-1", "ten", "5,"):
         with pytest.raises(ValueError, match="`num_episodes`"):
             episodes_per_task(["reach", "push"], bad)
+
+
+def test_demos_cli_takes_the_flags_as_readme_types_them(capsys):
+    from lerobot_policy_jepawam.cli.common import parse
+    from lerobot_policy_jepawam.sim.demos import DemosConfig, cli_args
+
+    cfg = parse(DemosConfig, cli_args(["--env.task=push", "--num_episodes=300", "--env.image_size=96", "--no-video",
+                                       "--env.privileged_state", "--seed=1", "--overwrite", "--root=push"]))
+    assert isinstance(cfg.env, JepaWamFetchEnvConfig) and cfg.episodes == {"push": 300} and cfg.env.image_size == 96
+    assert cfg.video is False and cfg.env.privileged_state and cfg.overwrite and cfg.seed == 1
+    for bad, named in [(["--root=x", "--env.taks=push"], "--env.taks"), (["--root=x", "--env.task=fly"], "env.task"),
+                       (["--env.task=push"], "--root"), (["--root=x", "--num_episodes=1,2"], "num_episodes")]:
+        with pytest.raises(SystemExit) as exit_info:
+            parse(DemosConfig, cli_args(bad))
+        message = exit_info.value.code if isinstance(exit_info.value.code, str) else ""  # what the terminal shows
+        error = (capsys.readouterr().err + message).strip().splitlines()
+        assert len(error) == 1 and named in error[0], error

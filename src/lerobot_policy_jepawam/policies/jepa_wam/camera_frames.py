@@ -1,10 +1,26 @@
 """The policy's camera views out of a LeRobot batch, in `camera_keys` order: what the policy encodes and what
-`jepawam-cache` caches, checked once here."""
+`jepawam-cache` caches, checked once here.
+
+A view of another size than the policy was trained on, at the same aspect ratio, is resized to the trained size
+as the encoder resizes every frame (`vjepa.resize`), and the log says so once: a policy trained on a fast 128-px
+render then runs on LeRobot's stock 480-px MetaWorld env as well."""
+
+import logging
+from functools import cache
 
 import torch
 from torch import Tensor
 
+from lerobot_policy_jepawam.models.vjepa import resize
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
+
+logger = logging.getLogger(__name__)
+
+
+@cache
+def _log_resize(key: str, size: tuple[int, int], trained: tuple[int, int]) -> None:
+    logger.warning("`%s` arrives at %dx%d, the policy was trained on %dx%d frames: each is resized to that.",
+                   key, *size, *trained)
 
 
 def camera_frames(config: JepaWamConfig, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
@@ -17,10 +33,16 @@ def camera_frames(config: JepaWamConfig, batch: dict[str, Tensor]) -> tuple[Tens
                            "was configured with `camera_keys` in this order — rename the input with "
                            "`--rename_map` or retrain with other `camera_keys`.")
         img = batch[key]
-        expected = tuple(config.input_features[key].shape)
-        if not torch.is_floating_point(img) or img.shape[-3:] != expected:
-            raise ValueError(f"`{key}` must be float images in [0, 1] shaped (..., {', '.join(map(str, expected))}) "
-                             f"(channels first), got {img.dtype} {tuple(img.shape)}")
+        channels, *trained = config.input_features[key].shape
+        size = tuple(img.shape[-2:])
+        same_aspect = size[0] * trained[1] == size[1] * trained[0]
+        if not torch.is_floating_point(img) or img.shape[-3] != channels or not same_aspect:
+            raise ValueError(f"`{key}` must be float images in [0, 1] shaped (..., {channels}, H, W) (channels "
+                             f"first) at the policy's aspect ratio, H:W = {trained[0]}:{trained[1]} (trained on "
+                             f"{trained[0]}x{trained[1]}), got {img.dtype} {tuple(img.shape)}")
+        if size != tuple(trained):
+            _log_resize(key, size, tuple(trained))
+            img = resize(img, tuple(trained))
         if img.ndim == 5:
             current.append(img[:, 0])
             future.append(img[:, -1])
