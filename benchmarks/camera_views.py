@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from lerobot_policy_jepawam.sim import fetch_env
-from lerobot_policy_jepawam.sim.experts import expert_action
+from lerobot_policy_jepawam.sim.tasks import expert_action
 
 HIDDEN = 4  # pixels
 

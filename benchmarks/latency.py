@@ -8,11 +8,11 @@ peak while running chunks (the high-water mark restarts once the model is built)
 """
 
 import argparse
+import contextlib
 import functools
 import json
 import multiprocessing
 import os
-import shutil
 import statistics
 import sys
 import tempfile
@@ -27,6 +27,8 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch.utils.flop_counter import FlopCounterMode
+
+from lerobot_policy_jepawam.data.files import write_atomically
 
 TASK = "put the black bowl on the plate"
 IMAGE_SIZE = 224  # camera frames as fed to every policy; each resizes them itself (JEPA-WAM to 384, pi05 to 224)
@@ -102,19 +104,11 @@ def prepare_backbones(workdir: Path, tiny: bool) -> None:
     config + processor (vla_jepa's weights are built from the config in its own process, see `_random_qwen3_vl`)."""
     workdir.mkdir(parents=True, exist_ok=True)
     qwen, qwen3_vl = qwen25_dir(workdir, tiny), qwen3_vl_dir(workdir, tiny)
+    # Whole or not at all: a run killed halfway must not leave a directory that the next run reuses as complete.
     if not qwen.is_dir():
-        _write_atomically(qwen, lambda tmp: _write_qwen25(tmp, tiny))
+        write_atomically(qwen, lambda tmp: _write_qwen25(tmp, tiny))
     if not qwen3_vl.is_dir():
-        _write_atomically(qwen3_vl, lambda tmp: _write_qwen3_vl(qwen, tmp, tiny))
-
-
-def _write_atomically(directory: Path, write) -> None:
-    """A run killed halfway must not leave a directory that the next run reuses as complete (e.g. a tiny Qwen
-    trunk not yet replaced by the full-size one)."""
-    partial = directory.with_name(directory.name + ".partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    write(partial)
-    partial.rename(directory)
+        write_atomically(qwen3_vl, lambda tmp: _write_qwen3_vl(qwen, tmp, tiny))
 
 
 def _write_qwen25(directory: Path, tiny: bool) -> None:
@@ -320,37 +314,16 @@ def build_dit_expert(setting, workdir, tiny, device, dtype) -> Case:
     return Case(run, expert, {"euler_steps": config.num_inference_steps, "compute_dtype": compute})
 
 
-def _patch_tiny_pi05() -> None:
-    """pi05 hard-codes Gemma 2B / 300M and SigLIP-So400m; shrink them (widths only: it also hard-codes 8 heads)."""
-    from lerobot.policies.pi05 import modeling_pi05
-    from transformers.models.auto import CONFIG_MAPPING
-
-    def gemma(variant):
-        width = 64 if variant == "gemma_2b" else 32
-        return modeling_pi05.GemmaConfig(width=width, depth=2, mlp_dim=2 * width, num_heads=8, num_kv_heads=1,
-                                         head_dim=16)
-
-    def paligemma():
-        config = CONFIG_MAPPING["paligemma"]()
-        config.vision_config.update(dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2))
-        return config
-
-    modeling_pi05.get_gemma_config = gemma
-    modeling_pi05.CONFIG_MAPPING = {"paligemma": paligemma, "gemma": CONFIG_MAPPING["gemma"]}
-
-
 def build_pi05(setting, workdir, tiny, device, dtype) -> Case:
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-    if tiny:
-        _patch_tiny_pi05()
+    from lerobot_policy_jepawam.testing.tiny import tiny_pi05
+
     inputs, outputs = _features(setting, setting.cameras)
     config = PI05Config(device=device, dtype=dtype, input_features=inputs, output_features=outputs)
-    policy = PI05Policy(config)
-    if tiny:  # the SigLIP projector is hard-coded to 2048 outputs
-        model = policy.model.paligemma_with_expert.paligemma.model
-        model.multi_modal_projector.linear = torch.nn.Linear(32, 64)
+    with tiny_pi05() if tiny else contextlib.nullcontext():  # pi05 hard-codes Gemma 2B / 300M and SigLIP-So400m
+        policy = PI05Policy(config)
     policy.to(device).eval()
     batch = _observation(setting.cameras, setting, device)
     tokens = torch.randint(0, PI05_VOCAB, (1, config.tokenizer_max_length), device=device)

@@ -6,7 +6,20 @@ import re
 
 import pytest
 import torch
-from conftest import CAMERAS, TASKS, make_batch, observation, write_dataset
+from helpers import (
+    BIN,
+    CAMERAS,
+    TASKS,
+    TOY_REPO,
+    _policy_flags,
+    _run,
+    dataset_config,
+    dataset_policy,
+    make_batch,
+    observation,
+    training_batch,
+    write_dataset,
+)
 from lerobot.configs.policies import PreTrainedConfig
 from transformers.models.qwen2.modeling_qwen2 import Qwen2DecoderLayer
 
@@ -177,13 +190,12 @@ def test_each_switch_trains_saves_and_deploys(make_config, tmp_path, switch):
 
 def test_the_cache_holds_its_target_and_a_run_wanting_another_is_refused(backbones, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from test_feature_cache import REPO, _config, _setup, _training_batch
 
     data = write_dataset(tmp_path / "data", episodes=2, length=10)
-    config = _config(backbones, transition_target="future")
-    policy, pre, meta = _setup(config, data)
+    config = dataset_config(backbones, transition_target="future")
+    policy, pre, meta = dataset_policy(config, data)
     plan = cache_plan(config)
-    dataset = LeRobotDataset(REPO, root=data, return_uint8=True,
+    dataset = LeRobotDataset(TOY_REPO, root=data, return_uint8=True,
                              delta_timestamps={key: [0, config.future_offset / meta.fps] for key in CAMERAS})
     build(tmp_path / "cache", describe(plan.encoder, plan.camera_keys, config.future_offset, plan.contents, meta,
                                        transition_target=plan.transition_target),
@@ -191,18 +203,18 @@ def test_the_cache_holds_its_target_and_a_run_wanting_another_is_refused(backbon
           show_progress=False)
     cache = FeatureCache(tmp_path / "cache")
     assert cache.meta["transition_target"] == "future"
-    live = pre(_training_batch(config, meta, data, [0, 9, 13]))
+    live = pre(training_batch(config, meta, data, [0, 9, 13]))
     _, future = camera_frames(config, live)
     torch.testing.assert_close(cache.lookup("target", live["index"], "cpu"),
                                encode_current(policy.model.encoder, future), atol=1e-2, rtol=1e-2)
 
     cached = dict(feature_cache=str(tmp_path / "cache"))
-    batch = pre(_training_batch(_config(backbones, **cached), meta, data, [0, 1]))
-    joint, _, _ = _setup(_config(backbones, **cached), data)
+    batch = pre(training_batch(dataset_config(backbones, **cached), meta, data, [0, 1]))
+    joint, _, _ = dataset_policy(dataset_config(backbones, **cached), data)
     with pytest.raises(ValueError, match="transition_target: cache has 'future', needed 'joint'"):
         joint.forward(batch)
     for settings in (dict(transition_target="future"), dict(transition_loss_weight=0.0)):  # V-JEPA only reads Z_t
-        reader, _, _ = _setup(_config(backbones, **cached, **settings), data)
+        reader, _, _ = dataset_policy(dataset_config(backbones, **cached, **settings), data)
         assert reader.forward(batch)[1]["action_loss"] > 0
 
 
@@ -215,7 +227,6 @@ def test_full_size_irepa_head():
 
 @pytest.mark.slow
 def test_the_ablated_policy_trains_and_evaluates_through_lerobots_clis(backbones, tmp_path):
-    from test_cli import BIN, _policy_flags, _run
 
     data = write_dataset(tmp_path / "data")
     switches = dict(transition_target="endpoint_diff", transition_layer=1, alignment="irepa",

@@ -14,6 +14,8 @@ import torch
 SCRIPT = Path(__file__).parents[1] / "benchmarks" / "latency.py"
 PARTS = ["jepa_wam.vjepa_encoder", "jepa_wam.qwen_trunk", "jepa_wam.dit_expert"]
 ROWS = ["jepa_wam", "jepa_wam.trainable", "pi05", "vla_jepa", *PARTS]
+COLUMNS = ("model | views | compute | median ms | min-max ms | x pi05 | GFLOP | GFLOP/s | peak RSS MB | build peak MB"
+           " | weight MB")
 
 
 def _run(cmd: list[str], timeout: int) -> str:
@@ -31,7 +33,23 @@ def _run(cmd: list[str], timeout: int) -> str:
     return out
 
 
+def printed_table(log: str) -> tuple[str, dict]:
+    """The latency benchmark's printed header line and rows, {(model, views): {column: cell}}."""
+    lines, columns = log.splitlines(), COLUMNS.split(" | ")
+    start = lines.index(COLUMNS)
+    rows = {}
+    for line in lines[start + 1:]:
+        cells = line.split(" | ")
+        if len(cells) != len(columns):
+            break
+        rows[cells[0], int(cells[1])] = dict(zip(columns, cells))
+    return lines[start - 1], rows
+
+
+@pytest.mark.slow  # ~30 s of CPU: a process per row, the random backbones written first
 def test_tiny_latency_benchmark(tmp_path):
+    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
+
     out_json = tmp_path / "latency.json"
     # Three views here, two in the bf16 run below: each row is a process of its own, so one setting each.
     log = _run([sys.executable, str(SCRIPT), "--tiny", "--repeats", "1", "--warmup", "0", "--views", "3",
@@ -41,22 +59,33 @@ def test_tiny_latency_benchmark(tmp_path):
     assert "random initialisation" in log
     rows = {(row["model"], row["views"]): row for row in report["rows"]}
     assert sorted(rows) == sorted((model, 3) for model in ROWS)
+    header, table = printed_table(log)
+    assert header.endswith(describe_cpu()) and sorted(table) == sorted(rows)
+    pi05_ms = rows["pi05", 3]["median_ms"]
     for name, row in rows.items():
         assert "error" not in row, f"{name}: {row.get('error')}"
-        assert row["median_ms"] > 0 and row["gflop"] > 0 and row["peak_rss_mb"] > 0 and row["weight_mb"] > 0
-        assert row["peak_rss_since"] == "built" and row["build_peak_rss_mb"] > 0  # Linux resets the high-water mark
+        assert row["peak_rss_since"] == "built"  # Linux resets the high-water mark after building
         assert 0 < row["start_rss_mb"] < row["peak_rss_mb"]
-    assert rows["pi05", 3]["ratio_to_pi05"] == pytest.approx(1.0)
+        cells = table[name]
+        assert row["min_ms"] <= row["median_ms"] <= row["max_ms"] and cells["median ms"] == f"{row['median_ms']:.1f}"
+        assert float(cells["x pi05"]) == pytest.approx(row["median_ms"] / pi05_ms, abs=1e-3)
+        assert float(cells["GFLOP/s"]) == pytest.approx(row["gflop"] / row["median_ms"] * 1e3, rel=2e-3)
+    # FLOPs are counted, not timed: the deployed model is its parts and the glue between them, trainable or not.
+    gflop = {model: row["gflop"] for (model, _), row in rows.items()}
+    assert gflop["jepa_wam"] == gflop["jepa_wam.trainable"]
+    assert sum(gflop[p] for p in PARTS) <= gflop["jepa_wam"] < 1.05 * sum(gflop[p] for p in PARTS)
     summary = report["summary"]["3"]
     assert summary["sum_of_parts_ms"] == pytest.approx(sum(rows[p, 3]["median_ms"] for p in PARTS))
-    assert summary["deployed_over_parts"] > 0
+    assert (f"3 views: jepa_wam / pi05 = {rows['jepa_wam', 3]['median_ms'] / pi05_ms:.3f}; jepa_wam / sum of parts "
+            f"({summary['sum_of_parts_ms']:.1f} ms) = {summary['deployed_over_parts']:.3f}") in log
     in_process = rows["jepa_wam", 3]["parts_in_process_ms"]
-    assert sorted(in_process) == sorted(PARTS) and min(in_process.values()) > 0
+    assert sorted(in_process) == sorted(PARTS)
     assert summary["deployed_over_parts_in_process"] == pytest.approx(
         rows["jepa_wam", 3]["median_ms"] / sum(in_process.values()))
     assert 0 < summary["rss_over_weights_without_libraries"] < summary["rss_over_weights"]
 
 
+@pytest.mark.slow
 def test_tiny_latency_benchmark_in_bf16(tmp_path):
     from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import cpu_has_native
 
@@ -76,12 +105,23 @@ def test_tiny_latency_benchmark_in_bf16(tmp_path):
 
 
 def test_tiny_train_step_benchmark(tmp_path):
+    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
     out_json = tmp_path / "train_step.json"
     log = _run([sys.executable, str(SCRIPT.with_name("train_step.py")), "--size", "tiny", "--steps", "1",
                 "--warmup", "1", "--workdir", str(tmp_path), "--json", str(out_json)], timeout=120)
     (row,) = json.loads(out_json.read_text())
     assert "random initialisation" in log and row["size"] == "tiny"
-    assert row["on_the_fly"]["median_s"] > 0 and row["cached"]["median_s"] > 0 and row["cache_build_s_per_frame"] > 0
+    lines = log.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("JEPA-WAM training step"))
+    assert lines[header].endswith(describe_cpu()) and f"computing in {row['compute_dtype']};" in lines[header]
+    fly, cached = row["on_the_fly"], row["cached"]
+    assert lines[header + 2].split() == [
+        "tiny", "2", f"{fly['median_s']:.3f}", f"{cached['median_s']:.3f}", f"{row['ratio']:.2f}",
+        f"{fly['gflop']:.0f}", f"{cached['gflop']:.0f}", f"{row['flop_ratio']:.2f}", f"{fly['samples_per_s']:.2f}",
+        f"{cached['samples_per_s']:.2f}", f"{row['cache_build_s_per_frame']:.3f}"]
+    for timed in (fly, cached):  # one timed step after the warmup one
+        assert timed["min_s"] == timed["median_s"] == timed["max_s"]
+        assert timed["samples_per_s"] == pytest.approx(row["batch_size"] / timed["median_s"])
     assert row["ratio"] == pytest.approx(row["cached"]["median_s"] / row["on_the_fly"]["median_s"])
     assert row["on_the_fly"]["gflop"] > row["cached"]["gflop"] > 0  # the cache removes the V-JEPA passes
     assert row["flop_ratio"] == pytest.approx(row["cached"]["gflop"] / row["on_the_fly"]["gflop"])

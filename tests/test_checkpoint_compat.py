@@ -6,7 +6,7 @@ layout; the processors are loaded as `lerobot-eval` loads them, from their saved
 from pathlib import Path
 
 import torch
-from conftest import make_batch, observation
+from helpers import make_batch, observation
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from safetensors.torch import load_file

@@ -2,22 +2,29 @@
 `pip install`, `lerobot-train`, `--resume=true`, and `lerobot-eval --policy.path` on a checkpoint
 directory that is all the eval machine has."""
 
-import contextlib
 import json
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
 from pathlib import Path
 from types import SimpleNamespace
 
-import psutil
 import pytest
 import torch
-from conftest import CAMERAS, TASKS, tiny_overrides, write_dataset
-from test_statistics import assert_global_quantiles, saved_normaliser_stats
+from helpers import (
+    BIN,
+    CAMERAS,
+    SUPPORT,
+    TASKS,
+    _free_port,
+    _policy_flags,
+    _run,
+    assert_global_quantiles,
+    saved_normaliser_stats,
+    write_dataset,
+)
 
 from lerobot_policy_jepawam.cli import quickstart
 from lerobot_policy_jepawam.cli.quickstart import PRETRAINED_ENCODER
@@ -25,62 +32,20 @@ from lerobot_policy_jepawam.data.feature_cache import FeatureCache, encoder_fing
 from lerobot_policy_jepawam.models.vjepa import build_encoder, load_pretrained
 from lerobot_policy_jepawam.testing.tiny import write_tiny_qwen, write_tiny_vjepa
 
-BIN = Path(sys.executable).parent
-SUPPORT = Path(__file__).parent / "support"
-
-
-def _run(cmd: list[str], cwd: Path, timeout: int = 600, on_failure=lambda: "") -> str:
-    pythonpath = os.pathsep.join(filter(None, [str(SUPPORT), os.environ.get("PYTHONPATH")]))
-    env = os.environ | {"PYTHONPATH": pythonpath, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled",
-                        "GLOO_SOCKET_IFNAME": "lo"}
-    # Output goes to files, not pipes: a rank that outlives a kill would otherwise hold the pipe open forever.
-    out, err = cwd / f"{Path(cmd[0]).name}.stdout", cwd / f"{Path(cmd[0]).name}.stderr"
-    with out.open("w") as stdout, err.open("w") as stderr:
-        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=stdout, stderr=stderr, text=True)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            # torchrun starts each rank in a session of its own, so the whole tree is killed, not a group.
-            tree = psutil.Process(proc.pid)
-            alive = tree.children(recursive=True)
-            ranks = sorted(_rank_of(p) for p in alive)
-            for p in [*alive, tree]:
-                with contextlib.suppress(psutil.NoSuchProcess):
-                    p.kill()
-            proc.wait()
-            pytest.fail(f"timed out after {timeout}s (ranks still running: {ranks}): {' '.join(cmd)}\n"
-                        f"{on_failure()}\n{out.read_text()[-3000:]}\n{err.read_text()[-5000:]}")
-    stdout, stderr = out.read_text(), err.read_text()
-    assert proc.returncode == 0, (f"{' '.join(cmd)}\n{on_failure()}\n--- stdout\n{stdout[-4000:]}\n"
-                                  f"--- stderr\n{stderr[-6000:]}")
-    return stdout + stderr
-
-
-def _rank_of(process: psutil.Process) -> str:
-    with contextlib.suppress(psutil.Error):
-        return process.environ().get("RANK", f"pid {process.pid}")
-    return f"pid {process.pid}"
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
 
 def test_after_install_a_fresh_process_finds_the_policy_and_the_env_without_flags(tmp_path):
     """One interpreter, as a CLI starts: the plugin must not pay robosuite's import, yet once LeRobot's LIBERO env
     is imported it finds the repack's initial states (unadapted: FileNotFoundError on `<task>.pruned_init`)."""
     code = (
-        "import importlib.metadata as md, sys\n"
-        "assert 'lerobot_policy_jepawam' in {d.metadata['Name'] for d in md.distributions()}\n"
+        "import importlib.metadata as md, json, sys\n"
+        "facts = {'installed': 'lerobot_policy_jepawam' in {d.metadata['Name'] for d in md.distributions()}}\n"
         "from lerobot.utils.import_utils import register_third_party_plugins\n"
         "register_third_party_plugins()\n"
-        "assert 'robosuite' not in sys.modules and 'lerobot.envs.libero' not in sys.modules\n"
+        "facts['sim_modules'] = sorted({'robosuite', 'lerobot.envs.libero'} & set(sys.modules))\n"
         "from lerobot.configs.policies import PreTrainedConfig\n"
         "from lerobot.policies.factory import get_policy_class\n"
-        "assert {'jepa_wam', 'pi05_jepa'} <= set(PreTrainedConfig.get_known_choices())\n"
-        "assert get_policy_class('jepa_wam').__name__ == 'JepaWamPolicy'\n"
+        "facts['policies'] = sorted(PreTrainedConfig.get_known_choices())\n"
+        "facts['jepa_wam_class'] = get_policy_class('jepa_wam').__name__\n"
         "from dataclasses import dataclass\n"
         "import draccus\n"
         "from lerobot.envs.configs import EnvConfig\n"
@@ -88,17 +53,19 @@ def test_after_install_a_fresh_process_finds_the_policy_and_the_env_without_flag
         "class Eval:\n"
         "    env: EnvConfig\n"
         "cfg = draccus.parse(Eval, args=['--env.type=jepawam_fetch', '--env.task=push', '--env.image_size=96']).env\n"
-        "assert type(cfg).__name__ == 'JepaWamFetchEnvConfig' and cfg.features['pixels/front'].shape == (96, 96, 3)\n"
+        "facts['env'] = [type(cfg).__name__, list(cfg.features['pixels/front'].shape)]\n"
         "import lerobot.envs.libero as libero\n"
-        "from lerobot_policy_jepawam.compat.libero_offline import _suite_init_states\n"
-        "assert libero.get_task_init_states is _suite_init_states\n"
+        "init = libero.get_task_init_states\n"
+        "facts['libero_init_states'] = f'{init.__module__}.{init.__qualname__}'\n"
+        "open('facts.json', 'w').write(json.dumps(facts))\n"
     )
     _run([sys.executable, "-c", code], tmp_path)
-
-
-def _policy_flags(backbones) -> list[str]:
-    flags = [f"--policy.{k}={v}" for k, v in tiny_overrides(backbones).items()]
-    return flags + [f"--policy.camera_keys={json.dumps(CAMERAS)}", "--policy.device=cpu", "--policy.push_to_hub=false"]
+    facts = json.loads((tmp_path / "facts.json").read_text())
+    assert facts["installed"]
+    assert facts["sim_modules"] == []
+    assert {"jepa_wam", "pi05_jepa"} <= set(facts["policies"]) and facts["jepa_wam_class"] == "JepaWamPolicy"
+    assert facts["env"] == ["JepaWamFetchEnvConfig", [96, 96, 3]]
+    assert facts["libero_init_states"] == "lerobot_policy_jepawam.compat.libero_offline._suite_init_states"
 
 
 def test_dataset_delivers_t_and_t_plus_delta_clamped_at_episode_end(tmp_path, make_config):
@@ -311,6 +278,7 @@ SCRIPTS = {"jepawam-cache": "--cache_dir", "jepawam-fit-check": "--heldout_every
            "jepawam-robustness": "--videos_per_cell", "jepawam-stats": "--dataset.repo_id"}
 
 
+@pytest.mark.slow  # two interpreters importing LeRobot per script: ~30 s of CPU each
 @pytest.mark.parametrize(("script", "field"), SCRIPTS.items())
 def test_console_script_answers_help_and_a_bad_flag_without_library_noise(script, field):
     """Without a system FFmpeg LeRobot would log torchcodec's failed loads, a traceback each, before the help."""

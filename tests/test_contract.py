@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import make_batch, observation, tiny_overrides
+from helpers import make_batch, observation, tiny_overrides, write_dataset
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -19,7 +19,6 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.utils.constants import ACTION
 from safetensors.torch import load_file, save_file
-from test_cli import write_dataset
 
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import JepaWamPolicy

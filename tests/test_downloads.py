@@ -3,12 +3,12 @@ local port) and torch's hub cache in a temporary TORCH_HOME."""
 
 import pytest
 import torch
-from test_pi05_jepa import jepa_config
+from helpers import jepa_config
 
 from lerobot_policy_jepawam.models.vjepa import build_encoder, load_pretrained
 from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import JepaWamPolicy
 from lerobot_policy_jepawam.policies.pi05_jepa.modeling_pi05jepa import PI05JepaPolicy
-from lerobot_policy_jepawam.testing.tiny import write_tiny_vjepa
+from lerobot_policy_jepawam.testing.tiny import tiny_pi05, write_tiny_vjepa
 
 NAME = "vjepa2_1_vitl_dist_vitG_384.pt"
 UNREACHABLE = f"http://127.0.0.1:9/vjepa2/{NAME}"  # the discard port: nothing listens, the connection is refused
@@ -31,7 +31,8 @@ def test_unreachable_checkpoint_is_one_error_naming_file_url_cache_and_the_local
 
 
 def test_unreachable_teacher_names_its_own_option(cache):
-    policy = PI05JepaPolicy(jepa_config(vjepa_teacher_checkpoint=UNREACHABLE))
+    with tiny_pi05():
+        policy = PI05JepaPolicy(jepa_config(vjepa_teacher_checkpoint=UNREACHABLE))
     with pytest.raises(RuntimeError, match=r"pass a local copy with `--policy\.vjepa_teacher_checkpoint=PATH`"):
         policy.teacher(torch.device("cpu"))
 

@@ -4,7 +4,7 @@ import sys
 
 import pytest
 import torch
-from conftest import CAMERAS, write_dataset
+from helpers import CAMERAS, write_dataset
 
 from lerobot_policy_jepawam.cli.pretrain_encoder import block_masks, main, visible_indices
 from lerobot_policy_jepawam.cli.quickstart import PRETRAINED_ENCODER

@@ -7,18 +7,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import CAMERAS, tiny_overrides, write_dataset
-from lerobot.datasets.factory import resolve_delta_timestamps
+from helpers import (
+    CAMERAS,
+    TOY_REPO,
+    build_cache,
+    dataset_config,
+    dataset_policy,
+    jepa_config,
+    training_batch,
+    write_dataset,
+)
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.policies.factory import make_policy, make_pre_post_processors
+from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_policy_jepawam.cli.cache import cache_plan, frame_batches
 from lerobot_policy_jepawam.data.feature_cache import FeatureCache, build, describe
 from lerobot_policy_jepawam.models.representation import encode_current, joint_target
 from lerobot_policy_jepawam.policies.jepa_wam.camera_frames import camera_frames
-from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
-
-REPO = "local/jepawam_toy"
 
 
 @pytest.fixture(scope="module")
@@ -26,40 +31,12 @@ def data(tmp_path_factory) -> Path:
     return write_dataset(tmp_path_factory.mktemp("cache_test") / "data", episodes=2, length=10)
 
 
-def _config(backbones, **overrides) -> JepaWamConfig:
-    return JepaWamConfig(**tiny_overrides(backbones) | dict(camera_keys=list(CAMERAS), device="cpu") | overrides)
-
-
-def _setup(config, data):
-    meta = LeRobotDataset(REPO, root=data).meta
-    torch.manual_seed(0)
-    policy = make_policy(config, ds_meta=meta)
-    pre, _ = make_pre_post_processors(config, dataset_stats=meta.stats)
-    return policy, pre, meta
-
-
-def _build(cache_dir, policy, pre, meta, data, dtype="float16", shard_size=8, frames=None):
-    config = policy.config
-    delta = {key: [0, config.future_offset / meta.fps] for key in config.camera_keys}
-    dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta, return_uint8=True)
-    frames = frames or frame_batches(dataset, pre, cache_plan(config), batch_size=4, num_workers=0)
-    description = describe(policy.model.encoder, config.camera_keys, config.future_offset, ("current", "target"),
-                           meta)
-    return build(cache_dir, description, policy.model.encoder, frames, shard_size=shard_size, dtype=dtype,
-                 show_progress=False)
-
-
-def _training_batch(config, meta, data, indices):
-    dataset = LeRobotDataset(REPO, root=data, delta_timestamps=resolve_delta_timestamps(config, meta))
-    return torch.utils.data.default_collate([dataset[i] for i in indices])
-
-
 @pytest.mark.parametrize("dtype", ["float16", "bfloat16"])
 def test_cached_features_and_losses_match_on_the_fly(backbones, data, tmp_path, dtype):
-    policy, pre, meta = _setup(_config(backbones), data)
-    _build(tmp_path / "cache", policy, pre, meta, data, dtype=dtype)
+    policy, pre, meta = dataset_policy(dataset_config(backbones), data)
+    build_cache(tmp_path / "cache", policy, pre, meta, data, dtype=dtype)
     indices = [0, 7, 9, 12, 19]  # across shards, and frames whose t+δ is clamped at the episode's end
-    live = pre(_training_batch(policy.config, meta, data, indices))
+    live = pre(training_batch(policy.config, meta, data, indices))
     images, future = camera_frames(policy.config, live)
     cache = FeatureCache(tmp_path / "cache")
     tol = dict(rtol=1e-2, atol=1e-2) if dtype == "float16" else dict(rtol=4e-2, atol=4e-2)
@@ -68,11 +45,11 @@ def test_cached_features_and_losses_match_on_the_fly(backbones, data, tmp_path, 
     assert torch.allclose(cache.lookup("target", live["index"], "cpu"),
                           joint_target(policy.model.encoder, images, future), **tol)
 
-    cached_cfg = _config(backbones, feature_cache=str(tmp_path / "cache"))
+    cached_cfg = dataset_config(backbones, feature_cache=str(tmp_path / "cache"))
     assert cached_cfg.observation_delta_indices is None  # the future frame is not decoded any more
-    cached_policy, cached_pre, _ = _setup(cached_cfg, data)
+    cached_policy, cached_pre, _ = dataset_policy(cached_cfg, data)
     cached_policy.load_state_dict(policy.state_dict())
-    cached = cached_pre(_training_batch(cached_cfg, meta, data, indices))
+    cached = cached_pre(training_batch(cached_cfg, meta, data, indices))
     policy.train(), cached_policy.train()
     _, live_logs = policy.forward(live)
     _, cached_logs = cached_policy.forward(cached)
@@ -81,26 +58,27 @@ def test_cached_features_and_losses_match_on_the_fly(backbones, data, tmp_path, 
 
 
 def test_a_cache_made_with_other_settings_is_refused(backbones, data, tmp_path):
-    policy, pre, meta = _setup(_config(backbones), data)
-    _build(tmp_path / "cache", policy, pre, meta, data)
-    batch = pre(_training_batch(_config(backbones, feature_cache="x"), meta, data, [0, 1]))
+    policy, pre, meta = dataset_policy(dataset_config(backbones), data)
+    build_cache(tmp_path / "cache", policy, pre, meta, data)
+    batch = pre(training_batch(dataset_config(backbones, feature_cache="x"), meta, data, [0, 1]))
 
-    other_offset, _, _ = _setup(_config(backbones, future_offset=5, feature_cache=str(tmp_path / "cache")), data)
+    cached = str(tmp_path / "cache")
+    other_offset, _, _ = dataset_policy(dataset_config(backbones, future_offset=5, feature_cache=cached), data)
     with pytest.raises(ValueError, match="future_offset: cache has 3, needed 5"):
         other_offset.forward(batch)
 
-    other_weights, _, _ = _setup(_config(backbones, feature_cache=str(tmp_path / "cache")), data)
+    other_weights, _, _ = dataset_policy(dataset_config(backbones, feature_cache=cached), data)
     with torch.no_grad():
         other_weights.model.encoder.patch_embed.proj.weight.add_(1e-3)
     with pytest.raises(ValueError, match="encoder_sha256"):
         other_weights.forward(batch)
 
-    other_numerics, _, _ = _setup(_config(backbones, vjepa_numerics="release_bf16",
-                                          feature_cache=str(tmp_path / "cache")), data)
+    other_numerics, _, _ = dataset_policy(dataset_config(backbones, vjepa_numerics="release_bf16",
+                                                         feature_cache=cached), data)
     with pytest.raises(ValueError, match="encoder: cache has .*float32.*needed .*bfloat16"):
         other_numerics.forward(batch)
 
-    unknown, _, _ = _setup(_config(backbones, feature_cache=str(tmp_path / "missing")), data)
+    unknown, _, _ = dataset_policy(dataset_config(backbones, feature_cache=str(tmp_path / "missing")), data)
     with pytest.raises(FileNotFoundError, match="jepawam-cache"):
         unknown.forward(batch)
 
@@ -108,17 +86,17 @@ def test_a_cache_made_with_other_settings_is_refused(backbones, data, tmp_path):
 def test_a_bf16_policy_reads_a_cache_built_in_fp32_and_builds_its_own(backbones, data, tmp_path, monkeypatch):
     from lerobot_policy_jepawam.policies.jepa_wam import modeling_jepawam
 
-    policy, pre, meta = _setup(_config(backbones), data)
-    _build(tmp_path / "fp32", policy, pre, meta, data)
+    policy, pre, meta = dataset_policy(dataset_config(backbones), data)
+    build_cache(tmp_path / "fp32", policy, pre, meta, data)
     monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: True)
-    half, _, _ = _setup(_config(backbones, dtype="bfloat16", feature_cache=str(tmp_path / "fp32")), data)
+    half, _, _ = dataset_policy(dataset_config(backbones, dtype="bfloat16", feature_cache=str(tmp_path / "fp32")), data)
     half.load_state_dict(policy.state_dict())
     assert half.model.encoder.blocks[0].attn.qkv.weight.dtype == torch.bfloat16  # held, yet the same weights' hash
-    batch = pre(_training_batch(half.config, meta, data, [0, 5]))
+    batch = pre(training_batch(half.config, meta, data, [0, 5]))
     _, logs = half.train().forward(batch)
     assert logs["transition_loss"] > 0
 
-    _build(tmp_path / "bf16", half, pre, meta, data)  # from the held encoder, under its bf16 autocast
+    build_cache(tmp_path / "bf16", half, pre, meta, data)  # from the held encoder, under its bf16 autocast
     fp32_cache, bf16_cache = FeatureCache(tmp_path / "fp32"), FeatureCache(tmp_path / "bf16")
     assert bf16_cache.meta["encoder_sha256"] == fp32_cache.meta["encoder_sha256"]
     index = torch.arange(20)
@@ -128,11 +106,11 @@ def test_a_bf16_policy_reads_a_cache_built_in_fp32_and_builds_its_own(backbones,
 
 
 def test_an_interrupted_build_resumes_without_redoing_finished_shards(backbones, data, tmp_path):
-    policy, pre, meta = _setup(_config(backbones), data)
-    _build(tmp_path / "whole", policy, pre, meta, data)
+    policy, pre, meta = dataset_policy(dataset_config(backbones), data)
+    build_cache(tmp_path / "whole", policy, pre, meta, data)
 
     delta = {key: [0, policy.config.future_offset / meta.fps] for key in policy.config.camera_keys}
-    dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta, return_uint8=True)
+    dataset = LeRobotDataset(TOY_REPO, root=data, delta_timestamps=delta, return_uint8=True)
     frames = frame_batches(dataset, pre, cache_plan(policy.config), batch_size=4, num_workers=0)
     calls = []
 
@@ -143,7 +121,7 @@ def test_an_interrupted_build_resumes_without_redoing_finished_shards(backbones,
         yield from frames(lo, hi)
 
     with pytest.raises(KeyboardInterrupt):
-        _build(tmp_path / "cache", policy, pre, meta, data, frames=interrupted)
+        build_cache(tmp_path / "cache", policy, pre, meta, data, frames=interrupted)
     first = tmp_path / "cache" / "current" / "00000.npy"
     assert first.is_file() and not (tmp_path / "cache" / "current" / "00001.npy").exists()
     with pytest.raises(ValueError, match="incomplete"):
@@ -151,7 +129,8 @@ def test_an_interrupted_build_resumes_without_redoing_finished_shards(backbones,
     stamp = first.stat().st_mtime_ns
 
     calls.clear()
-    _build(tmp_path / "cache", policy, pre, meta, data, frames=lambda lo, hi: (calls.append(lo), frames(lo, hi))[1])
+    build_cache(tmp_path / "cache", policy, pre, meta, data,
+                frames=lambda lo, hi: (calls.append(lo), frames(lo, hi))[1])
     assert calls == [8, 16] and first.stat().st_mtime_ns == stamp
     for content in ("current", "target"):
         for shard in range(3):
@@ -162,12 +141,11 @@ def test_an_interrupted_build_resumes_without_redoing_finished_shards(backbones,
 
 
 def test_pi05_jepa_reads_the_same_teacher_targets_from_the_cache(data, tmp_path):
-    from test_pi05_jepa import jepa_config
 
     from lerobot_policy_jepawam.policies.pi05_jepa.modeling_pi05jepa import PI05JepaPolicy
-    from lerobot_policy_jepawam.testing.tiny import write_tiny_paligemma_tokenizer, write_tiny_vjepa
+    from lerobot_policy_jepawam.testing.tiny import tiny_pi05, write_tiny_paligemma_tokenizer, write_tiny_vjepa
 
-    meta = LeRobotDataset(REPO, root=data).meta
+    meta = LeRobotDataset(TOY_REPO, root=data).meta
     tokenizer = write_tiny_paligemma_tokenizer(tmp_path / "tok", corpus=["pick up the red block"])
     teacher = write_tiny_vjepa(tmp_path / "teacher.pt", preset="vit_tiny", seed=3)
     settings = dict(tokenizer_name=str(tokenizer), tokenizer_max_length=48, future_offset=3,
@@ -176,15 +154,16 @@ def test_pi05_jepa_reads_the_same_teacher_targets_from_the_cache(data, tmp_path)
     pre, _ = make_pre_post_processors(live_cfg, dataset_stats=meta.stats)
     plan = cache_plan(live_cfg)
     delta = {key: [0, 3 / meta.fps] for key in meta.features if key.startswith("observation.")}
-    dataset = LeRobotDataset(REPO, root=data, delta_timestamps=delta)
+    dataset = LeRobotDataset(TOY_REPO, root=data, delta_timestamps=delta)
     build(tmp_path / "cache", describe(plan.encoder, plan.camera_keys, 3, plan.contents, meta), plan.encoder,
           frame_batches(dataset, pre, plan, batch_size=4, num_workers=0), shard_size=8, show_progress=False)
 
     live_batch = pre(torch.utils.data.default_collate([dataset[i] for i in (0, 9, 15)]))
     cached_cfg = jepa_config(**settings, feature_cache=str(tmp_path / "cache"))
     assert cached_cfg.observation_delta_indices is None  # the t+δ frame is not decoded any more
-    cached = PI05JepaPolicy(cached_cfg, dataset_meta=meta)
-    expected = PI05JepaPolicy(live_cfg, dataset_meta=meta).world_model_target(live_batch)
+    with tiny_pi05():
+        cached = PI05JepaPolicy(cached_cfg, dataset_meta=meta)
+        expected = PI05JepaPolicy(live_cfg, dataset_meta=meta).world_model_target(live_batch)
     got = cached.world_model_target({"index": live_batch["index"]})
     assert got.shape == expected.shape and torch.allclose(got, expected, rtol=1e-2, atol=1e-2)
     assert not cached._teacher  # loaded only to check the cache's weights hash

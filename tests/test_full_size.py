@@ -12,6 +12,8 @@ from lerobot_policy_jepawam.models.representation import encode_current
 from lerobot_policy_jepawam.models.transition_head import TransitionHead
 from lerobot_policy_jepawam.models.vjepa import build_encoder
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
+from lerobot_policy_jepawam.policies.pi05_jepa.configuration_pi05jepa import PI05JepaConfig
+from lerobot_policy_jepawam.policies.pi05_jepa.modeling_pi05jepa import PI05JepaPytorch
 from lerobot_policy_jepawam.testing.tiny import QWEN25_05B
 
 
@@ -65,3 +67,21 @@ def test_robotwin_preset_and_overrides():
     assert JepaWamConfig(preset="libero_release").chunk_size == 20
     with pytest.raises(ValueError, match="preset"):
         JepaWamConfig(preset="nope")
+
+
+def test_pi05_jepa_follows_the_paper_on_the_meta_device():
+    config = PI05JepaConfig(device="cpu", input_features={
+        "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),
+        "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),
+        OBS_STATE: PolicyFeature(FeatureType.STATE, (8,))},
+        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (7,))})
+    config.validate_features()
+    assert (config.future_offset, config.wm_loss_weight, config.wm_warmup_steps) == (31, 0.1, 1000)
+    assert config.target_cameras == ["observation.images.image"]  # the primary camera only, as the authors
+    assert config.tokenizer_name == "google/paligemma-3b-pt-224"
+    with torch.device("meta"):
+        model = PI05JepaPytorch(config)
+        prediction = model.spatial_head(torch.empty(2, 64, 2048))
+    assert model.future_tokens.shape == (64, 2048)
+    assert model.spatial_head.fc1.weight.shape == (2048, 2048) and model.spatial_head.fc2.weight.shape == (1408, 2048)
+    assert prediction.shape == (2, 24 * 24, 1408)  # ViT-g/16 @384: a 24x24 grid of 1408-d patches

@@ -1,6 +1,7 @@
 """What a user of a pushed policy meets: the model card `push_model_to_hub` uploads, its Python snippet run in a
 fresh interpreter (no CLI, so no plugin discovery), and fine-tuning through `--peft.*`."""
 
+import json
 import re
 import shutil
 import subprocess
@@ -11,19 +12,18 @@ from types import SimpleNamespace
 import pytest
 import torch
 import yaml
-from conftest import make_batch, observation, write_dataset
+from helpers import BIN, _run, jepa_config, make_batch, observation, write_dataset
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.policies import pretrained
 from peft import PeftModel
-from test_cli import BIN, _run
-from test_pi05_jepa import jepa_config
 
 from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import JepaWamPolicy
 from lerobot_policy_jepawam.policies.model_card import INSTALL, PAPER, PAPER_URL, hub_repo
 from lerobot_policy_jepawam.policies.pi05_jepa.modeling_pi05jepa import PI05JepaPolicy
+from lerobot_policy_jepawam.testing.tiny import tiny_pi05
 
 CHECKPOINT = Path(__file__).parent / "artifacts" / "checkpoint_v0_1"
 PROCESSOR_FILES = ["policy_preprocessor.json", "policy_preprocessor_step_3_normalizer_processor.safetensors",
@@ -84,7 +84,8 @@ def test_card_of_a_fine_tuned_imported_release_and_of_pi05_jepa(make_config):
     assert "**Base VLM:** `qwen`, with LoRA" in card  # the tiny Qwen's local directory
     assert "Dataset" not in card and "Training:" not in card
 
-    pi05 = PI05JepaPolicy(jepa_config(pretrained_path="lerobot/pi05_base", license="gemma"))
+    with tiny_pi05():
+        pi05 = PI05JepaPolicy(jepa_config(pretrained_path="lerobot/pi05_base", license="gemma"))
     card = pi05.generate_model_card("me/libero", "pi05_jepa", pi05.config.license, ["libero"]).content
     assert card_metadata(card)["base_model"] == "lerobot/pi05_base" and card_metadata(card)["license"] == "gemma"
     assert {"libero", "pi05_jepa"} <= set(card_metadata(card)["tags"])
@@ -163,9 +164,11 @@ def test_without_the_cards_import_line_lerobot_does_not_know_the_policy(tmp_path
 def test_card_snippet_loads_and_acts_in_a_fresh_interpreter(tmp_path, adapter):
     """The card's Python, verbatim, in an interpreter that never ran a LeRobot CLI (~15 s of imports)."""
     directory = peft_adapter(tmp_path / "adapter")[1] if adapter else CHECKPOINT
-    code = card_snippet(directory, adapter) + "assert action.shape == (1, 4) and torch.isfinite(action).all()\n"
+    code = card_snippet(directory, adapter) + "import json\nprint(json.dumps(action.tolist()))\n"
     run = fresh_python(code, tmp_path)
     assert run.returncode == 0, run.stderr[-3000:]
+    action = torch.tensor(json.loads(run.stdout.splitlines()[-1]))
+    assert action.shape == (1, 4) and torch.isfinite(action).all()
 
 
 @pytest.mark.slow

@@ -11,18 +11,33 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
+from helpers import (
+    ACTION_DIM,
+    BIN,
+    CAMERAS,
+    PI05_CHUNK,
+    PI05_FUTURE,
+    PI05_IMAGE_SIZE,
+    PI05_SHARED,
+    PI05_TOKENS,
+    STATE_DIM,
+    _run,
+    assert_global_quantiles,
+    jepa_config,
+    pi05_batch,
+    pi05_features,
+    saved_normaliser_stats,
+    write_dataset,
+)
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from safetensors.torch import load_file, save_file
 
-from lerobot_policy_jepawam.policies.pi05_jepa.configuration_pi05jepa import PI05JepaConfig
 from lerobot_policy_jepawam.policies.pi05_jepa.modeling_pi05jepa import (
     NEW_KEY_PREFIXES,
     PI05JepaPolicy,
-    PI05JepaPytorch,
     SpatialTargetHead,
 )
 from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import (
@@ -32,27 +47,16 @@ from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import (
 )
 from lerobot_policy_jepawam.testing.tiny import tiny_pi05, write_tiny_paligemma_tokenizer, write_tiny_vjepa
 
-CAMERAS = ["observation.images.front", "observation.images.wrist"]
-STATE_DIM, ACTION_DIM, IMAGE_SIZE, TOKENS, CHUNK, FUTURE = 6, 4, 32, 8, 4, 4
-SHARED = dict(device="cpu", push_to_hub=False, chunk_size=CHUNK, n_action_steps=2, tokenizer_max_length=TOKENS,
-              image_resolution=(IMAGE_SIZE, IMAGE_SIZE))
-
-
-def _features() -> dict:
-    return dict(
-        input_features={**{cam: PolicyFeature(FeatureType.VISUAL, (3, IMAGE_SIZE, IMAGE_SIZE)) for cam in CAMERAS},
-                        OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,))},
-        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
-    )
-
-
-def jepa_config(**overrides) -> PI05JepaConfig:
-    tiny = dict(tiny_backbones=True, num_future_tokens=FUTURE, vjepa_teacher_preset="vit_tiny", wm_warmup_steps=10)
-    return PI05JepaConfig(**_features(), **(SHARED | tiny | overrides))
-
 
 def new_key(key: str) -> bool:
     return key.startswith(NEW_KEY_PREFIXES)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def tiny_backbones():
+    """Every pi05 and pi05_jepa of this module is built at toy size."""
+    with tiny_pi05():
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -60,23 +64,9 @@ def policies() -> tuple[PI05Policy, PI05JepaPolicy]:
     """A tiny pi05 and a tiny pi05_jepa holding the same pi05 weights."""
     torch.manual_seed(0)
     jepa = PI05JepaPolicy(jepa_config())
-    with tiny_pi05():
-        pi05 = PI05Policy(PI05Config(**SHARED, **_features()))
+    pi05 = PI05Policy(PI05Config(**PI05_SHARED, **pi05_features()))
     pi05.load_state_dict({k: v for k, v in jepa.state_dict().items() if not new_key(k)}, strict=True)
     return pi05, jepa
-
-
-def make_batch(batch_size: int = 2, seed: int = 0) -> dict:
-    g = torch.Generator().manual_seed(seed)
-    batch = {cam: torch.rand(batch_size, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g) for cam in CAMERAS}
-    batch[future_key(CAMERAS[0])] = torch.rand(batch_size, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g)
-    batch[OBS_STATE] = torch.randn(batch_size, STATE_DIM, generator=g)
-    batch[OBS_LANGUAGE_TOKENS] = torch.randint(0, 500, (batch_size, TOKENS), generator=g)
-    mask = torch.ones(batch_size, TOKENS, dtype=torch.bool)
-    mask[0, 5:] = False  # right padding, as the tokenizer step writes it
-    batch[OBS_LANGUAGE_ATTENTION_MASK] = mask
-    batch[ACTION] = torch.randn(batch_size, CHUNK, ACTION_DIM, generator=g)
-    return batch
 
 
 def model_inputs(policy, batch):
@@ -89,7 +79,7 @@ def model_inputs(policy, batch):
 
 def test_select_action_equals_pi05(policies):
     pi05, jepa = policies
-    batch = make_batch()
+    batch = pi05_batch()
     observation = {k: v for k, v in batch.items() if k != ACTION and not k.endswith(".future")}
     actions = []
     for policy in (pi05, jepa):
@@ -102,7 +92,7 @@ def test_select_action_equals_pi05(policies):
 
 def test_training_action_loss_equals_pi05(policies):
     pi05, jepa = policies
-    batch = make_batch(seed=1)
+    batch = pi05_batch(seed=1)
     actions = pi05.prepare_action(batch)
     noise, time = torch.randn_like(actions), torch.tensor([0.3, 0.9])
     with torch.no_grad():
@@ -122,7 +112,7 @@ def test_training_action_loss_equals_pi05(policies):
 
 def test_wm_gradient_reaches_the_vlm_and_not_the_action_expert(policies):
     _, jepa = policies
-    batch = make_batch(seed=2)
+    batch = pi05_batch(seed=2)
     actions = jepa.prepare_action(batch)
     jepa.zero_grad(set_to_none=True)
     _, prediction = jepa.model.forward(*model_inputs(jepa, batch), actions, torch.randn_like(actions),
@@ -145,24 +135,6 @@ def test_wm_gradient_reaches_the_vlm_and_not_the_action_expert(policies):
 # --- sizes and the spatial read-out ------------------------------------------------------------------------
 
 
-def test_full_size_follows_the_paper_on_the_meta_device():
-    config = PI05JepaConfig(device="cpu", input_features={
-        "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),
-        "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),
-        OBS_STATE: PolicyFeature(FeatureType.STATE, (8,))},
-        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (7,))})
-    config.validate_features()
-    assert (config.future_offset, config.wm_loss_weight, config.wm_warmup_steps) == (31, 0.1, 1000)
-    assert config.target_cameras == ["observation.images.image"]  # the primary camera only, as the authors
-    assert config.tokenizer_name == "google/paligemma-3b-pt-224"
-    with torch.device("meta"):
-        model = PI05JepaPytorch(config)
-        prediction = model.spatial_head(torch.empty(2, 64, 2048))
-    assert model.future_tokens.shape == (64, 2048)
-    assert model.spatial_head.fc1.weight.shape == (2048, 2048) and model.spatial_head.fc2.weight.shape == (1408, 2048)
-    assert prediction.shape == (2, 24 * 24, 1408)  # ViT-g/16 @384: a 24x24 grid of 1408-d patches
-
-
 def test_spatial_head_lays_out_patches_and_cameras_as_the_target():
     """With the MLP made the identity, target patch (3i+1, 3j+1) of camera v is future token (i, j)'s v-th slice:
     row-major patches, cameras one after the other, as `representation.joint_target` orders them."""
@@ -182,19 +154,19 @@ def test_spatial_head_lays_out_patches_and_cameras_as_the_target():
 
 def test_future_tokens_attention_and_positions_token_by_token(policies):
     _, jepa = policies
-    batch = make_batch()
+    batch = pi05_batch()
     with torch.no_grad():
         prefix_pad, prefix_att = jepa.model.embed_prefix(*model_inputs(jepa, batch))[1:]
         actions = jepa.prepare_action(batch)
         suffix_pad, suffix_att = jepa.model.embed_suffix(actions, torch.tensor([0.5, 0.5]))[1:3]
     att, positions = jepa.model.attention_layout(prefix_pad, prefix_att, suffix_pad, suffix_att)
     n_prefix = prefix_pad.shape[1]
-    n_images = n_prefix - TOKENS
-    future = range(n_prefix, n_prefix + FUTURE)
-    suffix = range(n_prefix + FUTURE, n_prefix + FUTURE + CHUNK)
+    n_images = n_prefix - PI05_TOKENS
+    future = range(n_prefix, n_prefix + PI05_FUTURE)
+    suffix = range(n_prefix + PI05_FUTURE, n_prefix + PI05_FUTURE + PI05_CHUNK)
     for b in range(2):
         valid_prefix = [k for k in range(n_prefix) if prefix_pad[b, k]]
-        assert len(valid_prefix) == n_images + (5 if b == 0 else TOKENS)
+        assert len(valid_prefix) == n_images + (5 if b == 0 else PI05_TOKENS)
         for q in valid_prefix:  # image and language rows
             assert all(att[b, q, k] for k in valid_prefix)
             assert not any(att[b, q, k] for k in [*future, *suffix])
@@ -216,7 +188,7 @@ def test_future_tokens_attention_and_positions_token_by_token(policies):
     assert torch.equal(att[:, keep][:, :, keep], pi05_att)
     assert torch.equal(positions[:, keep], torch.cumsum(pad, dim=1) - 1)
     n_valid = prefix_pad.sum(1, keepdim=True)
-    assert torch.equal(positions[:, list(suffix)], n_valid + torch.arange(CHUNK))  # as `denoise_step` offsets them
+    assert torch.equal(positions[:, list(suffix)], n_valid + torch.arange(PI05_CHUNK))  # as `denoise_step` offsets them
 
 
 def test_inference_runs_neither_future_tokens_nor_head_nor_teacher():
@@ -224,7 +196,7 @@ def test_inference_runs_neither_future_tokens_nor_head_nor_teacher():
     policy = PI05JepaPolicy(jepa_config())
     calls = []
     policy.model.spatial_head.register_forward_hook(lambda *_: calls.append("head"))
-    batch = make_batch()
+    batch = pi05_batch()
     policy.select_action({k: v for k, v in batch.items() if k != ACTION})
     assert calls == [] and policy._teacher == ()
     policy.train()
@@ -255,7 +227,7 @@ def test_wm_weight_warms_up_linearly_across_save_and_resume(tmp_path):
     for _ in range(4):
         policy.update()
     assert policy.wm_weight() == pytest.approx(0.04)
-    batch = make_batch()
+    batch = pi05_batch()
     loss, logs = policy.forward(batch)
     assert logs["wm_weight"] == pytest.approx(0.04) and logs["wm_loss"] > 0
     assert loss.item() == pytest.approx(logs["action_loss"] + 0.04 * logs["wm_loss"], rel=1e-5)
@@ -270,9 +242,25 @@ def test_wm_weight_warms_up_linearly_across_save_and_resume(tmp_path):
     assert resumed.wm_weight() == pytest.approx(0.1)
 
 
+def test_a_checkpoint_saved_with_tiny_backbones_false_still_loads(tmp_path):
+    """0.1.0 wrote its test hook `tiny_backbones` into every config.json: it is read past and never written again."""
+    torch.manual_seed(0)
+    policy = PI05JepaPolicy(jepa_config())
+    policy.save_pretrained(tmp_path / "old")
+    config_file = tmp_path / "old" / "config.json"
+    saved = json.loads(config_file.read_text())
+    assert "tiny_backbones" not in saved
+    config_file.write_text(json.dumps(saved | {"tiny_backbones": False}))
+    loaded = PI05JepaPolicy.from_pretrained(tmp_path / "old")
+    assert loaded.config.num_future_tokens == PI05_FUTURE
+    assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in policy.state_dict().items())
+    loaded.save_pretrained(tmp_path / "new")
+    assert json.loads((tmp_path / "new" / "config.json").read_text()) == saved
+
+
 def test_teacher_is_absent_from_the_saved_checkpoint(tmp_path, policies):
     _, jepa = policies
-    jepa.forward(make_batch())  # builds the teacher
+    jepa.forward(pi05_batch())  # builds the teacher
     teacher_keys = set(jepa._teacher[0].state_dict())
     jepa.save_pretrained(tmp_path)
     saved = set(load_file(tmp_path / "model.safetensors"))
@@ -346,9 +334,9 @@ def test_processor_hands_pi05_frame_t_and_keeps_t_plus_delta_aside(tmp_path):
 
 def _two_frame_sample(seed: int = 0) -> dict:
     g = torch.Generator().manual_seed(seed)
-    sample = {cam: torch.rand(2, 2, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g) for cam in CAMERAS}
+    sample = {cam: torch.rand(2, 2, 3, PI05_IMAGE_SIZE, PI05_IMAGE_SIZE, generator=g) for cam in CAMERAS}
     sample[OBS_STATE] = torch.rand(2, 2, STATE_DIM, generator=g) * 2 - 1
-    sample[ACTION] = torch.zeros(2, CHUNK, ACTION_DIM)
+    sample[ACTION] = torch.zeros(2, PI05_CHUNK, ACTION_DIM)
     sample["task"] = ["pick up the block", "pick up the block"]
     return sample
 
@@ -375,7 +363,7 @@ def test_fine_tuning_from_a_local_pi05_copy_gets_the_pi05_jepa_processors(tmp_pa
 
 def test_a_batch_that_skipped_the_pi05_jepa_processor_fails_clearly(policies):
     _, jepa = policies
-    batch = make_batch()
+    batch = pi05_batch()
     with pytest.raises(KeyError, match=re.escape(future_key(CAMERAS[0]))):
         jepa.forward({k: v for k, v in batch.items() if not k.endswith(".future")})
     stacked = {**batch, CAMERAS[0]: torch.stack([batch[CAMERAS[0]]] * 2, 1)}
@@ -388,14 +376,15 @@ def test_a_batch_that_skipped_the_pi05_jepa_processor_fails_clearly(policies):
 
 @pytest.mark.slow
 def test_lerobot_train_then_lerobot_eval(tmp_path):
-    from test_cli import BIN, _run, write_dataset
-
     data = write_dataset(tmp_path / "data", episodes=2, length=8)
     tokenizer = write_tiny_paligemma_tokenizer(tmp_path / "tok", corpus=["reach", "pick up the red block"])
     teacher = write_tiny_vjepa(tmp_path / "vjepa_tiny.pt", preset="vit_tiny")
-    flags = ["--policy.type=pi05_jepa", "--policy.tiny_backbones=true", "--policy.device=cpu",
+    # pi05 at toy size in both CLIs (tests/support/tiny_pi05_backbones): LeRobot imports any --*.discover_packages_path
+    tiny = "--tiny_pi05.discover_packages_path=tiny_pi05_backbones"
+    flags = ["--policy.type=pi05_jepa", tiny, "--policy.device=cpu",
              "--policy.push_to_hub=false", "--policy.chunk_size=4", "--policy.n_action_steps=2",
-             f"--policy.image_resolution=[{IMAGE_SIZE},{IMAGE_SIZE}]", f"--policy.num_future_tokens={FUTURE}",
+             f"--policy.image_resolution=[{PI05_IMAGE_SIZE},{PI05_IMAGE_SIZE}]",
+             f"--policy.num_future_tokens={PI05_FUTURE}",
              "--policy.future_offset=3", "--policy.vjepa_teacher_preset=vit_tiny",
              f"--policy.vjepa_teacher_checkpoint={teacher}", f"--policy.tokenizer_name={tokenizer}",
              "--policy.tokenizer_max_length=48", "--policy.wm_warmup_steps=2",
@@ -409,12 +398,10 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
     ckpt = out / "checkpoints" / "000003" / "pretrained_model"
     saved = load_file(ckpt / "model.safetensors")
     assert int(saved["train_step"]) == 3 and not any("norms_block" in k for k in saved)
-    from test_statistics import assert_global_quantiles, saved_normaliser_stats
-
     assert_global_quantiles(saved_normaliser_stats(ckpt), data)
 
     eval_dir = tmp_path / "eval"
-    _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=jepawam_toy",
+    _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", tiny, "--policy.device=cpu", "--env.type=jepawam_toy",
           "--env.discover_packages_path=jepawam_toy_env", "--eval.n_episodes=2", "--eval.batch_size=2",
           f"--output_dir={eval_dir}"], tmp_path)
     assert json.loads((eval_dir / "eval_info.json").read_text())["overall"]["n_episodes"] == 2

@@ -2,7 +2,7 @@ import copy
 
 import pytest
 import torch
-from conftest import CAMERAS, make_batch, observation
+from helpers import CAMERAS, make_batch, observation
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_jepawam.models.predictor import build_prompt
@@ -324,12 +324,32 @@ def test_bf16_policy_holds_frozen_weights_in_bf16_without_changing_a_result(make
     assert torch.equal(loaded.state_dict()[weight], half.state_dict()[weight].float())
 
 
-def test_compiles_only_when_asked(make_config):
-    compiled = _policy(make_config, compile_model=True)
-    blocks = (compiled.model.encoder, compiled.model.predictor.llm, compiled.model.action_expert.model)
-    assert all(m._compiled_call_impl is not None for m in blocks)
-    assert _policy(make_config).model.encoder._compiled_call_impl is None
-    assert compiled.state_dict().keys() == _policy(make_config).state_dict().keys()
+def test_compiles_only_when_asked_and_trains_and_acts_through_the_compiled_blocks(make_config, monkeypatch):
+    """torch.compile is spied on here (inductor itself is the slow test's): it must be given the encoder, Qwen and the
+    DiT, and a training step and an action chunk must run through what it returned."""
+    compiled, called = [], []
+
+    def compile_spy(forward, *args, **kwargs):
+        compiled.append(forward.__self__)
+
+        def run(*inputs, **kw):
+            called.append(forward.__self__)
+            return forward(*inputs, **kw)
+
+        return run
+
+    monkeypatch.setattr(torch, "compile", compile_spy)
+    eager = _policy(make_config)
+    assert compiled == []
+    policy = _policy(make_config, compile_model=True)
+    blocks = [policy.model.encoder, policy.model.predictor.llm, policy.model.action_expert.model]
+    assert compiled == blocks
+    assert policy.state_dict().keys() == eager.state_dict().keys()
+    for run in (lambda: policy.forward(make_batch()),
+                lambda: policy.eval().predict_action_chunk(observation(make_batch(with_future=False)))):
+        called.clear()
+        run()
+        assert all(any(c is block for c in called) for block in blocks), [type(c).__name__ for c in called]
 
 
 @pytest.mark.slow

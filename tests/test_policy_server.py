@@ -6,8 +6,8 @@ LeRobot's async-inference modules set up logging, into `./logs`, when imported, 
 own temporary directory."""
 
 import contextlib
+import os
 import pickle  # nosec: the server's own wire format
-import socket
 import subprocess
 import sys
 import threading
@@ -19,10 +19,12 @@ import grpc
 import numpy as np
 import pytest
 import torch
-from conftest import ACTION_DIM, CAMERAS, IMAGE_SIZE, STATE_DIM, TASKS
+from helpers import ACTION_DIM, CAMERAS, IMAGE_SIZE, STATE_DIM, SUPPORT, TASKS, _free_port
 
 JEPA_WAM_CHECKPOINT = Path(__file__).parent / "artifacts" / "checkpoint_v0_1"
-SERVER = Path(sys.executable).parent / "jepawam-policy-server"
+# `jepawam-policy-server`, with pi05 built at toy size (tests/support/tiny_pi05_backbones).
+SERVER = [sys.executable, "-c",
+          "import tiny_pi05_backbones; from lerobot_policy_jepawam.cli.policy_server import main; main()"]
 CHUNK = 4  # both checkpoints' chunk_size
 
 
@@ -59,20 +61,16 @@ class TinyRobot:
         return action
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory) -> SimpleNamespace:
     root, port = tmp_path_factory.mktemp("server"), _free_port()
     log = root / "server.log"
-    cmd = [str(SERVER), "--host=127.0.0.1", f"--port={port}", "--fps=30", "--inference_latency=0",
+    cmd = [*SERVER, "--host=127.0.0.1", f"--port={port}", "--fps=30", "--inference_latency=0",
            "--obs_queue_timeout=1"]
+    pythonpath = os.pathsep.join(filter(None, [str(SUPPORT), os.environ.get("PYTHONPATH")]))
     with log.open("w") as out:
-        proc = subprocess.Popen(cmd, cwd=root, stdout=out, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(cmd, cwd=root, stdout=out, stderr=subprocess.STDOUT,
+                                env=os.environ | {"PYTHONPATH": pythonpath})
     try:
         yield SimpleNamespace(address=_listening(proc, f"127.0.0.1:{port}", log), log=log)
     finally:
@@ -104,7 +102,7 @@ def _tiny_pi05_jepa_checkpoint(directory: Path) -> Path:
     from lerobot_policy_jepawam.policies.pi05_jepa.configuration_pi05jepa import PI05JepaConfig
     from lerobot_policy_jepawam.policies.pi05_jepa.modeling_pi05jepa import PI05JepaPolicy
     from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import make_pi05_jepa_pre_post_processors
-    from lerobot_policy_jepawam.testing.tiny import write_tiny_paligemma_tokenizer
+    from lerobot_policy_jepawam.testing.tiny import tiny_pi05, write_tiny_paligemma_tokenizer
 
     tokenizer = write_tiny_paligemma_tokenizer(directory / "tokenizer", corpus=TASKS)
     config = PI05JepaConfig(
@@ -112,10 +110,11 @@ def _tiny_pi05_jepa_checkpoint(directory: Path) -> Path:
                         OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,))},
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
         device="cpu", push_to_hub=False, chunk_size=CHUNK, n_action_steps=2, image_resolution=(32, 32),
-        tiny_backbones=True, num_future_tokens=4, vjepa_teacher_preset="vit_tiny", tokenizer_name=str(tokenizer),
+        num_future_tokens=4, vjepa_teacher_preset="vit_tiny", tokenizer_name=str(tokenizer),
         tokenizer_max_length=48)
     torch.manual_seed(0)
-    PI05JepaPolicy(config).save_pretrained(directory)
+    with tiny_pi05():
+        PI05JepaPolicy(config).save_pretrained(directory)
     stats = {key: {"q01": -torch.ones(dim), "q99": torch.ones(dim)} for key, dim in
              ((OBS_STATE, STATE_DIM), (ACTION, ACTION_DIM))}
     for pipeline in make_pi05_jepa_pre_post_processors(config, dataset_stats=stats):

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import assert_render_close
+from helpers import BIN, _run, assert_render_close
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
 from lerobot.envs.factory import make_env, make_env_pre_post_processors
@@ -23,7 +23,6 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.processor.env_processor import LiberoProcessorStep
 from safetensors import safe_open
-from test_cli import BIN, _run
 
 from lerobot_policy_jepawam.models.representation import encode_current, joint_target
 from lerobot_policy_jepawam.models.vjepa import VJEPA_NUMERICS, VJEPAEncoder, VJEPASpec, preprocess

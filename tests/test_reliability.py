@@ -10,11 +10,21 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import make_batch, observation, write_dataset
+from helpers import (
+    BIN,
+    SUPPORT,
+    TOY_REPO,
+    _policy_flags,
+    _run,
+    build_cache,
+    dataset_config,
+    dataset_policy,
+    make_batch,
+    observation,
+    write_dataset,
+)
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import OBS_STATE
-from test_cli import BIN, SUPPORT, _policy_flags, _run
-from test_feature_cache import REPO, _build, _config, _setup
 
 from lerobot_policy_jepawam.data.feature_cache import FORMAT_VERSION, FeatureCache
 from lerobot_policy_jepawam.policies.jepa_wam import modeling_jepawam
@@ -78,7 +88,7 @@ def test_a_run_killed_while_checkpointing_resumes_from_the_previous_checkpoint(t
     out = tmp_path / "train"
     ckpts = out / "checkpoints"
     cmd = [sys.executable, str(SUPPORT / "train_killed_mid_save.py"), "--policy.type=jepa_wam",
-           *_policy_flags(backbones), f"--dataset.repo_id={REPO}", f"--dataset.root={data}", "--batch_size=2",
+           *_policy_flags(backbones), f"--dataset.repo_id={TOY_REPO}", f"--dataset.root={data}", "--batch_size=2",
            "--num_workers=0", "--save_freq=2", "--steps=4", "--wandb.enable=false", "--seed=1",
            f"--output_dir={out}"]
     env = os.environ | {"PYTHONPATH": os.pathsep.join([str(SUPPORT), os.environ.get("PYTHONPATH", "")]),
@@ -129,8 +139,8 @@ def test_a_checkpoint_without_its_qwen_files_says_what_is_missing(make_config, t
 @pytest.fixture
 def cache(backbones, tmp_path):
     data = write_dataset(tmp_path / "data", episodes=2, length=10)
-    policy, pre, meta = _setup(_config(backbones), data)
-    _build(tmp_path / "cache", policy, pre, meta, data)
+    policy, pre, meta = dataset_policy(dataset_config(backbones), data)
+    build_cache(tmp_path / "cache", policy, pre, meta, data)
     return tmp_path / "cache", policy
 
 
@@ -146,8 +156,8 @@ def _open(cache_dir, policy) -> FeatureCache:
 def test_every_shard_is_recorded_and_an_intact_cache_opens(cache):
     cache_dir, policy = cache
     meta = json.loads((cache_dir / "meta.json").read_text())
-    assert meta["format"] == FORMAT_VERSION
-    assert sorted(meta["shards"]) == [f"{c}/{i:05d}.npy" for c in ("current", "target") for i in range(3)]
+    shards = [f"{c}/{i:05d}.npy" for c in ("current", "target") for i in range(3)]
+    assert meta["format"] == FORMAT_VERSION and sorted(meta["shards"]) == shards
     assert all(meta["shards"][n]["bytes"] == (cache_dir / n).stat().st_size for n in meta["shards"])
     assert _open(cache_dir, policy).lookup("target", torch.arange(20), "cpu").shape[0] == 20
 
@@ -235,6 +245,7 @@ def _eval_actions(checkpoint, out, batch_size, monkeypatch) -> tuple[list[np.nda
     return [episode for rollout in rollouts for episode in rollout], tasks
 
 
+@pytest.mark.slow  # ~1 min of CPU: lerobot-eval starts a process per env at batch size 4
 def test_eval_gives_each_episode_the_same_actions_at_batch_size_4_as_at_1(fetch_checkpoint, tmp_path, monkeypatch):
     together, tasks = _eval_actions(fetch_checkpoint, tmp_path / "b4", 4, monkeypatch)
     alone, _ = _eval_actions(fetch_checkpoint, tmp_path / "b1", 1, monkeypatch)

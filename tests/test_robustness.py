@@ -7,11 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import assert_render_close, tiny_overrides
+from helpers import assert_render_close, tiny_overrides
 
 from lerobot_policy_jepawam.sim.config import PERTURBATIONS, JepaWamFetchEnvConfig
-from lerobot_policy_jepawam.sim.fetch_env import TASKS, FetchLanguageEnv
+from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv, scene_class
 from lerobot_policy_jepawam.sim.perturbations import PARAPHRASES, TRAINING_RANGE
+from lerobot_policy_jepawam.sim.tasks import TASKS
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
 VISUAL = ("camera", "robot", "light", "background", "noise", "layout")
@@ -44,7 +45,7 @@ def test_off_by_default_leaves_observations_as_they_were_before_perturbations_ex
     cfg = JepaWamFetchEnvConfig()
     assert cfg.perturbation is None and cfg.gym_kwargs["perturbation"] is None
     env = FetchLanguageEnv(**cfg.gym_kwargs)
-    assert env.perturbation is None and type(env.sim) is TASKS[cfg.task][0]  # gymnasium-robotics' own scene
+    assert env.perturbation is None and type(env.sim) is scene_class(cfg.task)  # gymnasium-robotics' own scene
 
 
 @pytest.mark.parametrize("dimension", VISUAL)
@@ -87,7 +88,7 @@ def test_robot_starts_the_gripper_displaced_without_touching_the_block():
 
 
 def test_language_gives_held_out_paraphrases_never_seen_in_demonstrations():
-    demo_instructions = {instruction.lower() for _, instruction in TASKS.values()}  # what jepawam-demos records
+    demo_instructions = {task.instruction.lower() for task in TASKS.values()}  # what jepawam-demos records
     paraphrases = {p for levels in PARAPHRASES.values() for level in levels for p in level}
     assert len(paraphrases) == 3 * 3 * len(TASKS)
     assert not {p.lower().strip(" .") for p in paraphrases} & demo_instructions

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import make_batch, observation
+from helpers import PI05_CHUNK, jepa_config, make_batch, observation, pi05_batch, tiny_overrides
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.rollout.inference.rtc import RTCInferenceEngine, supports_rtc_inference
@@ -104,14 +104,12 @@ def test_rtc_interface_and_its_refusals(make_config):
 
 
 def test_pi05_jepa_keeps_pi05s_rtc():
-    from test_pi05_jepa import CHUNK as PI05_CHUNK
-    from test_pi05_jepa import jepa_config
-    from test_pi05_jepa import make_batch as pi05_batch
-
     from lerobot_policy_jepawam.policies.pi05_jepa.modeling_pi05jepa import PI05JepaPolicy
+    from lerobot_policy_jepawam.testing.tiny import tiny_pi05
 
     torch.manual_seed(0)
-    policy = PI05JepaPolicy(jepa_config(rtc_config=RTCConfig(execution_horizon=PI05_CHUNK))).eval()
+    with tiny_pi05():
+        policy = PI05JepaPolicy(jepa_config(rtc_config=RTCConfig(execution_horizon=PI05_CHUNK))).eval()
     assert supports_rtc_inference(policy) and policy.model.rtc_processor is policy.rtc_processor
     batch = {k: v[:1] for k, v in pi05_batch().items() if k != ACTION and not k.endswith(".future")}
     leftover = torch.full((PI05_CHUNK, policy.config.max_action_dim), 0.7)
@@ -189,11 +187,9 @@ def _rollout(monkeypatch, checkpoint: Path, *args: str) -> tuple[dict, FetchSimR
 
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory, backbones):
-    from conftest import tiny_overrides  # the module-scoped twin of `make_config`
-
     from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
 
-    def make_config(**overrides):
+    def make_config(**overrides):  # the module-scoped twin of the `make_config` fixture
         return JepaWamConfig(**(tiny_overrides(backbones) | dict(device="cpu", push_to_hub=False) | overrides))
 
     root = tmp_path_factory.mktemp("rtc_checkpoints")

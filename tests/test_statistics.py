@@ -12,10 +12,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ACTION_DIM, CAMERAS, IMAGE_SIZE, STATE_DIM, TASKS
+from helpers import (
+    ACTION_DIM,
+    CAMERAS,
+    IMAGE_SIZE,
+    STATE_DIM,
+    TASKS,
+    all_frames,
+    assert_global_quantiles,
+    jepa_config,
+    saved_normaliser_stats,
+)
 from lerobot.datasets.io_utils import load_stats
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
+from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_jepawam.data import statistics as ds_stats
@@ -58,32 +68,6 @@ def write_goal_dataset(root: Path, episodes: int = 6, length: int = 15, images: 
 @pytest.fixture(scope="module")
 def goal_data(tmp_path_factory) -> Path:
     return write_goal_dataset(tmp_path_factory.mktemp("goal") / "data")
-
-
-def all_frames(root: Path) -> dict[str, np.ndarray]:
-    import pandas as pd
-
-    table = pd.concat(pd.read_parquet(p) for p in sorted((root / "data").rglob("*.parquet")))
-    return {k: np.stack(table[k].to_numpy()) for k in (OBS_STATE, ACTION)}
-
-
-def assert_global_quantiles(stats: dict, root: Path) -> None:
-    """`stats` (numpy or tensors) hold np.quantile over all of `root`'s frames for state and action."""
-    for key, x in all_frames(root).items():
-        for name, level in ds_stats.QUANTILES.items():
-            np.testing.assert_allclose(np.asarray(stats[key][name]), np.quantile(x, level, axis=0), rtol=1e-5,
-                                       atol=1e-6, err_msg=f"{key} {name}")
-
-
-def saved_normaliser_stats(ckpt: Path) -> dict:
-    """The preprocessor's normaliser stats as a checkpoint directory holds them."""
-    pre = PolicyProcessorPipeline.from_pretrained(ckpt, config_filename="policy_preprocessor.json")
-    step = next(s for s in pre.steps if isinstance(s, NormalizerProcessorStep))
-    stats: dict = {}
-    for name, value in step.state_dict().items():
-        key, stat = name.rsplit(".", 1)
-        stats.setdefault(key, {})[stat] = value.numpy()
-    return stats
 
 
 def test_lerobot_collapses_a_per_episode_constant_dimension_and_ours_does_not(goal_data):
@@ -188,8 +172,6 @@ def test_processor_normalises_with_global_stats_then_clamps_the_state(goal_data,
 
 
 def test_pi05_jepa_clamps_the_state_before_its_state_tokens(tmp_path):
-    from test_pi05_jepa import jepa_config
-
     from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import make_pi05_jepa_pre_post_processors
     from lerobot_policy_jepawam.testing.tiny import write_tiny_paligemma_tokenizer
 

@@ -17,7 +17,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors.torch import save_file
 
 sys.path.insert(0, str(Path(__file__).parents[1]))
-from conftest import ACTION_DIM, CAMERAS, IMAGE_SIZE, STATE_DIM, TASKS, make_batch, observation, tiny_overrides  # noqa: E402
+from helpers import ACTION_DIM, CAMERAS, IMAGE_SIZE, STATE_DIM, TASKS, make_batch, observation, tiny_overrides  # noqa: E402
 
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig  # noqa: E402
 from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import JepaWamPolicy  # noqa: E402

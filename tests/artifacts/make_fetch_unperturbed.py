@@ -21,7 +21,8 @@ VIEWS = ("front", "side")
 
 def observations() -> dict[str, np.ndarray]:
     """Per task: `{task}/{view}`, `/state` and `/instruction` at reset and 3 steps, `/render` after a 4th."""
-    from lerobot_policy_jepawam.sim.fetch_env import TASKS, FetchLanguageEnv
+    from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv
+    from lerobot_policy_jepawam.sim.tasks import TASKS
 
     result = {}
     for task in TASKS:

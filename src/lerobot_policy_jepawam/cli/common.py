@@ -5,6 +5,7 @@ import argparse
 import dataclasses
 import logging
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NoReturn, TypeVar
@@ -37,6 +38,24 @@ class DatasetPath:
 
     repo_id: str
     root: Path | None = None  # a local copy; default: LeRobot's cache ($HF_LEROBOT_HOME/<repo_id>)
+
+
+@contextmanager
+def saved_figure(path: Path, dpi: int = 120, **subplots):
+    """`plt.subplots(**subplots)`'s figure and axes to draw on in the block, then laid out and saved to `path`, on
+    machines without a display too."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(dpi=dpi, **subplots)
+    try:
+        yield fig, axes
+        fig.tight_layout()
+        fig.savefig(path)
+    finally:
+        plt.close(fig)
 
 
 def fail(message: str) -> NoReturn:

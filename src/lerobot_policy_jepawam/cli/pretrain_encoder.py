@@ -24,13 +24,15 @@ import copy
 import logging
 import math
 from dataclasses import dataclass, field, fields
+from functools import partial
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lerobot_policy_jepawam.cli.common import parse, switch
+from lerobot_policy_jepawam.cli.common import parse, saved_figure, switch
+from lerobot_policy_jepawam.data.files import write_atomically
 from lerobot_policy_jepawam.models.vjepa import (
     VJEPA_PRESETS,
     RoPE3D,
@@ -163,7 +165,7 @@ def learning_rate(cfg: PretrainConfig, step: int) -> float:
 
 
 def save(path: Path, model: Pretrainer, optimizer: torch.optim.Optimizer, step: int, losses: list[float]) -> None:
-    """The official layout, written to a temporary name and renamed, so an interrupted save keeps the last file."""
+    """The official layout; an interrupted save keeps the last file."""
     checkpoint = {
         "encoder": model.encoder.state_dict(),
         "predictor": model.predictor.state_dict(),
@@ -175,9 +177,7 @@ def save(path: Path, model: Pretrainer, optimizer: torch.optim.Optimizer, step: 
         "batch_size": model.cfg.batch_size,
         "pretrain_config": {f.name: _plain(getattr(model.cfg, f.name)) for f in fields(PretrainConfig)},
     }
-    partial = path.with_name(path.name + ".partial")
-    torch.save(checkpoint, partial)
-    partial.replace(path)
+    write_atomically(path, partial(torch.save, checkpoint))
 
 
 def _plain(value):
@@ -252,21 +252,13 @@ def dataset_clips(repo_id: str, root: Path, cfg: PretrainConfig, num_workers: in
 
 
 def plot_losses(losses: list[float], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     window = max(1, len(losses) // 50)
     smooth = torch.tensor(losses).unfold(0, window, 1).mean(1) if len(losses) >= window else torch.tensor(losses)
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
-    ax.plot(range(window, window + len(smooth)), smooth.tolist())
-    ax.set_xlabel("step")
-    ax.set_ylabel(f"L1 to the EMA target (mean of {window})")
-    ax.set_title("stand-in V-JEPA pretraining (image + 2-frame clips)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    with saved_figure(path, figsize=(6, 3.5)) as (_, ax):
+        ax.plot(range(window, window + len(smooth)), smooth.tolist())
+        ax.set_xlabel("step")
+        ax.set_ylabel(f"L1 to the EMA target (mean of {window})")
+        ax.set_title("stand-in V-JEPA pretraining (image + 2-frame clips)")
 
 
 @dataclass

@@ -22,9 +22,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
 
-from lerobot_policy_jepawam.cli.common import fail, parse, switch
-from lerobot_policy_jepawam.sim.config import TASK_NAMES, split_tasks
+from lerobot_policy_jepawam.cli.common import fail, parse, saved_figure, switch
+from lerobot_policy_jepawam.sim.config import split_tasks
 from lerobot_policy_jepawam.sim.demos import episodes_per_task, record, video_backend
+from lerobot_policy_jepawam.sim.tasks import TASK_NAMES, TASKS
 
 REPO_ID = "local/jepawam_fetch"
 IMAGE_SIZE = 96
@@ -182,27 +183,19 @@ def _evaluate(name: str, checkpoint: Path, cfg: QuickstartConfig) -> dict[str, f
 
 
 def _plot_losses(log: str, log_freq: int, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     # The n-th log line is step n * log_freq: the line's own "step:1K" is rounded to thousands.
     rows = [((n + 1) * log_freq, float(m[1]), float(m[2])) for n, m in
             enumerate(re.finditer(r"step:\S+ .*?action_loss:([0-9.]+) transition_loss:([0-9.]+)", log))]
     if not rows:
         return
     steps, action, transition = zip(*rows)
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
-    ax.plot(steps, action, label="action loss (flow matching)")
-    ax.plot(steps, transition, label="transition loss (patch cosine)")
-    ax.set_xlabel("optimizer step")
-    ax.set_ylabel("loss")
-    ax.set_title("JEPA-WAM tiny on the Fetch language tasks")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    with saved_figure(path, figsize=(6, 3.5)) as (_, ax):
+        ax.plot(steps, action, label="action loss (flow matching)")
+        ax.plot(steps, transition, label="transition loss (patch cosine)")
+        ax.set_xlabel("optimizer step")
+        ax.set_ylabel("loss")
+        ax.set_title("JEPA-WAM tiny on the Fetch language tasks")
+        ax.legend()
 
 
 def demos_per_task(cfg: QuickstartConfig) -> dict[str, int]:
@@ -213,13 +206,12 @@ def demos_per_task(cfg: QuickstartConfig) -> dict[str, int]:
 def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
     from transformers.utils import logging as transformers_logging
 
-    from lerobot_policy_jepawam.sim.fetch_env import TASKS
     from lerobot_policy_jepawam.testing.tiny import write_tiny_qwen
 
     start, out = time.time(), cfg.output_dir
     transformers_logging.disable_progress_bar()  # writing and loading the stand-in Qwen: a bar per file
     backbones = out / "backbones"
-    write_tiny_qwen(backbones / QWEN_DIR, corpus=[instruction for _, instruction in TASKS.values()], hidden_size=128,
+    write_tiny_qwen(backbones / QWEN_DIR, corpus=[task.instruction for task in TASKS.values()], hidden_size=128,
                     init_std=0.3)
     encoder = _write_encoder(backbones / VJEPA_FILE, cfg)
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from lerobot.configs.eval import EvalPipelineConfig
 
-from lerobot_policy_jepawam.cli.common import fail, parse
+from lerobot_policy_jepawam.cli.common import fail, parse, saved_figure
 from lerobot_policy_jepawam.sim.config import PERTURBATION_LEVELS, PERTURBATIONS, JepaWamFetchEnvConfig, split_tasks
 
 COLUMNS = dict(zip(PERTURBATIONS, ("Cam.", "Rob.", "Lang.", "Lit.", "Back.", "Noi.", "Lay."), strict=True))
@@ -155,41 +155,31 @@ def markdown(rows: list[dict], n_episodes: int, seed: int) -> str:
 
 
 def bar_chart(results: list[dict], tasks: list[str], levels: list[int], path: Path) -> None:
-    import matplotlib
+    from matplotlib import colormaps
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(tasks), figsize=(6.5 * len(tasks), 3.4), squeeze=False, sharey=True)
     width = 0.8 / len(levels)
-    for ax, task in zip(axes[0], tasks, strict=True):
-        bars = ax.bar(0, _rate(results, task=task, level=0), 0.6, color="0.35", label="in-distribution")
-        ax.bar_label(bars, fmt="%.0f", fontsize=6)
-        for i, level in enumerate(levels):
-            rates = {x: _rate(results, task=task, dimension=d, level=level) for x, d in enumerate(PERTURBATIONS, 1)}
-            rates = {x - 0.4 + width * (i + 0.5): r for x, r in rates.items() if r is not None}  # swept dimensions
-            bars = ax.bar(list(rates), list(rates.values()), width, label=f"level {level}",
-                          color=plt.cm.viridis(0.2 + 0.6 * i / max(1, len(levels) - 1)))
+    figure = saved_figure(path, ncols=len(tasks), figsize=(6.5 * len(tasks), 3.4), squeeze=False, sharey=True)
+    with figure as (_, axes):
+        for ax, task in zip(axes[0], tasks, strict=True):
+            bars = ax.bar(0, _rate(results, task=task, level=0), 0.6, color="0.35", label="in-distribution")
             ax.bar_label(bars, fmt="%.0f", fontsize=6)
-        ax.set_xticks(range(len(PERTURBATIONS) + 1), ["ID", *COLUMNS.values()])
-        ax.set_ylim(0, 108)
-        ax.set_title(f"{task} (episodes per bar: {results[0]['n_episodes']})")
-        ax.grid(axis="y", alpha=0.3)
-    axes[0][0].set_ylabel("success (%)")
-    axes[0][-1].legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+            for i, level in enumerate(levels):
+                rates = {x: _rate(results, task=task, dimension=d, level=level) for x, d in enumerate(PERTURBATIONS, 1)}
+                rates = {x - 0.4 + width * (i + 0.5): r for x, r in rates.items() if r is not None}  # swept dimensions
+                bars = ax.bar(list(rates), list(rates.values()), width, label=f"level {level}",
+                              color=colormaps["viridis"](0.2 + 0.6 * i / max(1, len(levels) - 1)))
+                ax.bar_label(bars, fmt="%.0f", fontsize=6)
+            ax.set_xticks(range(len(PERTURBATIONS) + 1), ["ID", *COLUMNS.values()])
+            ax.set_ylim(0, 108)
+            ax.set_title(f"{task} (episodes per bar: {results[0]['n_episodes']})")
+            ax.grid(axis="y", alpha=0.3)
+        axes[0][0].set_ylabel("success (%)")
+        axes[0][-1].legend(fontsize=7, loc="upper right")
 
 
 def frame_grid(env_cfg: JepaWamFetchEnvConfig, task: str, dimensions: list[str], levels: list[int], seed: int,
                path: Path) -> None:
     """The front view after reset(seed) of every (dimension, level), the unperturbed frame in the first column."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv
 
     def first_frame(dimension, level):
@@ -199,20 +189,17 @@ def frame_grid(env_cfg: JepaWamFetchEnvConfig, task: str, dimensions: list[str],
         return obs["pixels"]["front"], info["task"]
 
     reference, instruction = first_frame(None, 1)
-    fig, axes = plt.subplots(len(dimensions), len(levels) + 1, figsize=(2.1 * (len(levels) + 1), 2.3 * len(dimensions)),
-                             squeeze=False)
-    for row, dimension in zip(axes, dimensions, strict=True):
-        cells = [(reference, instruction, "in-distribution")]
-        cells += [(*first_frame(dimension, level), f"{dimension} {level}") for level in levels]
-        for ax, (image, text, title) in zip(row, cells, strict=True):
-            ax.imshow(image)
-            ax.set_xticks([]), ax.set_yticks([])
-            caption = title + ("\n" + textwrap.fill(f'"{text}"', 30) if dimension == "language" else "")
-            ax.set_title(caption, fontsize=6.5)
-    fig.suptitle(f"{task}, seed {seed}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with saved_figure(path, dpi=110, nrows=len(dimensions), ncols=len(levels) + 1, squeeze=False,
+                      figsize=(2.1 * (len(levels) + 1), 2.3 * len(dimensions))) as (fig, axes):
+        for row, dimension in zip(axes, dimensions, strict=True):
+            cells = [(reference, instruction, "in-distribution")]
+            cells += [(*first_frame(dimension, level), f"{dimension} {level}") for level in levels]
+            for ax, (image, text, title) in zip(row, cells, strict=True):
+                ax.imshow(image)
+                ax.set_xticks([]), ax.set_yticks([])
+                caption = title + ("\n" + textwrap.fill(f'"{text}"', 30) if dimension == "language" else "")
+                ax.set_title(caption, fontsize=6.5)
+        fig.suptitle(f"{task}, seed {seed}", fontsize=9)
 
 
 def write_reports(cfg: RobustnessConfig, results: list[dict]) -> dict:

@@ -12,22 +12,23 @@ reads them back by the dataset's global frame `index` when `--policy.feature_cac
 
 Shards are written to a temporary name, renamed when complete and then recorded in meta.json, so an
 interrupted run resumes by skipping the recorded shards. A reader checks every shard's size when it opens the
-cache and a shard's sha256 when it first maps it, so a truncated or altered shard is refused by name. The
-command that builds a cache is `cache_command.py`. Image augmentation (`--dataset.image_transforms.enable=true`)
-is not reflected in cached features.
+cache and a shard's sha256 when it first maps it, so a truncated or altered shard is refused by name (cli/cache.py
+builds a cache, policies/common.py reads it). Image augmentation (`--dataset.image_transforms.enable=true`) is not
+reflected in cached features.
 """
 
 import hashlib
 import json
 import logging
-import os
 import shutil
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from lerobot_policy_jepawam.data.files import TEMPORARY, write_atomically
 from lerobot_policy_jepawam.models.representation import encode_current
 from lerobot_policy_jepawam.models.representation import transition_target as encode_target
 from lerobot_policy_jepawam.models.vjepa import PREPROCESSING, VJEPAEncoder
@@ -73,23 +74,6 @@ def describe(encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int, 
     return description
 
 
-def open_checked(directory: str | Path, encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int,
-                 contents: tuple[str, ...], dataset_meta=None, *, transition_target: str = "joint") -> "FeatureCache":
-    """The cache a training run reads, after refusing it if it was made with other settings."""
-    cache = FeatureCache(directory)
-    cache.check(describe(encoder, camera_keys, future_offset, contents, dataset_meta,
-                         transition_target=transition_target))
-    return cache
-
-
-def frame_index(batch: dict) -> Tensor:
-    """The global dataset `index` of a training batch's frames: what cached features are looked up by."""
-    if "index" not in batch:
-        raise KeyError("`feature_cache` looks frames up by the dataset's global `index`, which this batch lacks: "
-                       "train on the LeRobotDataset the cache was built from, or unset `--policy.feature_cache`")
-    return batch["index"]
-
-
 class FeatureCache:
     """Read side: memory-mapped shards, looked up by global frame index."""
 
@@ -124,12 +108,10 @@ class FeatureCache:
                                  f"{self.records[name]['bytes']} were written: delete it and run the same "
                                  "`jepawam-cache` command again")
 
-    def _path(self, content: str, shard: int) -> Path:
-        return self.directory / _shard_name(content, shard)
-
     def _shard(self, content: str, shard: int) -> np.ndarray:
         if (content, shard) not in self._shards:
-            path, record = self._path(content, shard), self.records[_shard_name(content, shard)]
+            name = _shard_name(content, shard)
+            path, record = self.directory / name, self.records[name]
             if _sha256(path) != record["sha256"]:  # once per shard and run: one sequential read of it
                 raise ValueError(f"feature cache shard {path} is not the file that was written (sha256 differs): "
                                  "delete it and run the same `jepawam-cache` command again")
@@ -160,20 +142,8 @@ def _sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def _shard_ranges(total: int, shard_size: int) -> list[tuple[int, int]]:
-    return [(lo, min(lo + shard_size, total)) for lo in range(0, total, shard_size)]
-
-
-def _save_atomic(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_suffix(".tmp.npy")
-    np.save(tmp, array)
-    os.replace(tmp, path)
-
-
 def _write_meta(meta_file: Path, meta: dict) -> None:
-    tmp = meta_file.with_suffix(".tmp")
-    tmp.write_text(json.dumps(meta, indent=2))
-    os.replace(tmp, meta_file)
+    write_atomically(meta_file, lambda tmp: tmp.write_text(json.dumps(meta, indent=2)))
 
 
 @torch.no_grad()
@@ -199,6 +169,8 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
     directory.mkdir(parents=True, exist_ok=True)
     for content in description["contents"]:
         (directory / content).mkdir(exist_ok=True)
+    for stale in directory.glob(f"*/*{TEMPORARY}.npy"):  # a shard being written when a run was killed
+        stale.unlink()
     meta["shards"] = records
     _write_meta(meta_file, meta)
 
@@ -217,7 +189,8 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
     # A bf16 policy's own encoder holds its weights in bf16 (`hold_frozen_weights`): run it as training does.
     held = any(p.dtype == torch.bfloat16 for p in encoder.parameters())
     autocast = torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=held)
-    todo = [(i, r) for i, r in enumerate(_shard_ranges(total, shard_size))
+    ranges = [(lo, min(lo + shard_size, total)) for lo in range(0, total, shard_size)]
+    todo = [(i, r) for i, r in enumerate(ranges)
             if not all(_shard_name(c, i) in records for c in description["contents"])]
     done = total - sum(hi - lo for _, (lo, hi) in todo)
     views, patches = len(description["camera_keys"]), encoder.spec.num_patches
@@ -241,7 +214,7 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
                 bar.update(len(rows))
             for content, array in out.items():
                 name = _shard_name(content, shard)
-                _save_atomic(directory / name, array)
+                write_atomically(directory / name, partial(np.save, arr=array))
                 records[name] = {"bytes": (directory / name).stat().st_size, "sha256": _sha256(directory / name)}
             _write_meta(meta_file, meta)
     return directory

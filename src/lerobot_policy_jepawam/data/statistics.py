@@ -28,6 +28,8 @@ from lerobot.datasets.io_utils import write_stats
 from lerobot.datasets.utils import serialize_dict
 from lerobot.utils.constants import ACTION, OBS_PREFIX
 
+from lerobot_policy_jepawam.data.files import write_atomically
+
 logger = logging.getLogger(__name__)
 
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}  # LeRobot's keys and levels
@@ -114,9 +116,8 @@ def global_statistics(root: Path, features: dict[str, dict], cache_dir: Path | N
     stats = compute_statistics(frames)
     beyond = {k: beyond_range(x, stats[k]) for k, x in frames.items()}
     cache.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cache.with_suffix(f".{os.getpid()}.tmp")  # ranks of one run may race: whole files only
-    tmp.write_text(json.dumps({"root": str(root), "stats": serialize_dict(stats), "beyond_range": beyond}))
-    os.replace(tmp, cache)
+    payload = {"root": str(root), "stats": serialize_dict(stats), "beyond_range": beyond}
+    write_atomically(cache, lambda tmp: tmp.write_text(json.dumps(payload)))  # ranks of one run may race
     return GlobalStatistics(stats, beyond, cached=False)
 
 
@@ -148,6 +149,15 @@ def use_global_statistics(dataset_meta, cache_dir: Path | None = None) -> None:
     logger.info(f"normalisation statistics of {', '.join(result.stats)}: quantiles over all {frames} frames "
                 f"({'cached' if result.cached else 'computed'}), in place of LeRobot's per-episode averages")
     warn_if_out_of_range(result.beyond_range, "the dataset's global statistics")
+
+
+def pipeline_statistics(dataset_stats: dict | None, dataset_meta=None) -> dict | None:
+    """What a processor factory normalises with: `dataset_meta`'s statistics made global, where a caller gives it
+    (lerobot-train does not: the policy corrects `dataset.meta.stats` in place before the processors are built)."""
+    if dataset_meta is None:
+        return dataset_stats
+    use_global_statistics(dataset_meta)
+    return dataset_meta.stats
 
 
 def lerobot_statistics(root: Path, keys: list[str]) -> dict[str, dict[str, np.ndarray]]:

@@ -8,21 +8,17 @@ over that grid, which removes what all of a view's patches share and keeps how t
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lerobot_policy_jepawam.models.vjepa import MLP
 
-class TransitionHead(nn.Module):
+
+class TransitionHead(MLP):
     """Token-wise MLP d_llm -> hidden -> d_vjepa with GELU (896 -> 2048 -> 1024 in the paper)."""
 
     def __init__(self, in_dim: int, hidden_dim: int, out_dim: int):
-        super().__init__()
-        self.fc1 = nn.Linear(in_dim, hidden_dim)
-        self.act = nn.GELU()
-        self.fc2 = nn.Linear(hidden_dim, out_dim)
+        super().__init__(in_dim, hidden_dim, out_dim)
         for layer in (self.fc1, self.fc2):
             nn.init.xavier_uniform_(layer.weight)
             nn.init.zeros_(layer.bias)
-
-    def forward(self, hidden: Tensor) -> Tensor:
-        return self.fc2(self.act(self.fc1(hidden)))
 
     def loss(self, hidden: Tensor, target: Tensor) -> Tensor:
         return patch_cosine_distance(self(hidden), target)
@@ -65,8 +61,8 @@ def build_transition_head(config, in_dim: int, out_dim: int, grid: int) -> nn.Mo
     return TransitionHead(in_dim, config.transition_hidden_dim, out_dim)
 
 
-def patch_cosine_distance(prediction: Tensor, target: Tensor) -> Tensor:
-    """L_wm: mean over batch and patches of 1 - cos(Ŷ_n, Y_n); (B, N, D) -> scalar."""
+def patch_cosine_distance(prediction: Tensor, target: Tensor, dim: int | None = None) -> Tensor:
+    """L_wm: 1 - cos(Ŷ_n, Y_n) of (B, N, D) patches, averaged over batch and patches, or over `dim` only."""
     if prediction.shape != target.shape:
         raise ValueError(f"prediction {tuple(prediction.shape)} and target {tuple(target.shape)} differ in shape")
-    return (1 - F.cosine_similarity(prediction.float(), target.float(), dim=-1)).mean()
+    return (1 - F.cosine_similarity(prediction.float(), target.float(), dim=-1)).mean(dim)

@@ -133,14 +133,18 @@ class Attention(nn.Module):
 
 
 class MLP(nn.Module):
-    def __init__(self, dim: int, hidden_dim: int):
+    """Token-wise Linear -> GELU -> Linear, after a LayerNorm with `norm`: V-JEPA's and both world-model heads'."""
+
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int | None = None, approximate: str = "none",
+                 norm: bool = False):
         super().__init__()
-        self.fc1 = nn.Linear(dim, hidden_dim)
-        self.act = nn.GELU()
-        self.fc2 = nn.Linear(hidden_dim, dim)
+        self.norm = nn.LayerNorm(in_dim) if norm else nn.Identity()
+        self.fc1 = nn.Linear(in_dim, hidden_dim)
+        self.act = nn.GELU(approximate=approximate)
+        self.fc2 = nn.Linear(hidden_dim, out_dim or in_dim)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.fc2(self.act(self.fc1(x)))
+        return self.fc2(self.act(self.fc1(self.norm(x))))
 
 
 class LayerNorm(nn.LayerNorm):

@@ -19,8 +19,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import ActionProcessorStep, ComplementaryDataProcessorStep, ProcessorStepRegistry
+
+from lerobot_policy_jepawam.policies.jepa_wam.processor_jepawam import KeepsFeatures
 
 logger = logging.getLogger(__name__)
 
@@ -32,7 +33,7 @@ STATISTICS_SUFFIX = "_no_noops"
 
 @ProcessorStepRegistry.register(name="jepa_wam_release_gripper")
 @dataclass
-class ReleaseGripperStep(ActionProcessorStep):
+class ReleaseGripperStep(KeepsFeatures, ActionProcessorStep):
     """Last action dim: predicted open-ness g in [0, 1] -> LIBERO gripper command -sign(2g - 1).
     Exactly g = 0.5 gives 0, as `np.sign` does in the authors' evaluator."""
 
@@ -40,11 +41,6 @@ class ReleaseGripperStep(ActionProcessorStep):
         action = action.clone()
         action[..., -1] = -torch.sign(2 * action[..., -1] - 1)
         return action
-
-    def transform_features(
-        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
-    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
-        return features
 
 
 def statistics_suite(unnorm_key: str | None) -> str | None:
@@ -64,7 +60,7 @@ def instruction_suites(instruction: str) -> list[str]:
 
 @ProcessorStepRegistry.register(name="jepa_wam_release_suite_check")
 @dataclass
-class ReleaseSuiteCheckStep(ComplementaryDataProcessorStep):
+class ReleaseSuiteCheckStep(KeepsFeatures, ComplementaryDataProcessorStep):
     """One warning, at the first instruction that is a task of LIBERO suites other than `unnorm_key`'s."""
 
     unnorm_key: str
@@ -88,8 +84,3 @@ class ReleaseSuiteCheckStep(ComplementaryDataProcessorStep):
 
     def get_config(self) -> dict[str, Any]:
         return {"unnorm_key": self.unnorm_key}
-
-    def transform_features(
-        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
-    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
-        return features

@@ -9,8 +9,10 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
+from lerobot_policy_jepawam.cli.common import switch
+from lerobot_policy_jepawam.sim.tasks import TASK_NAMES
+
 CAMERA_NAMES = ("front", "side")
-TASK_NAMES = ("reach", "push", "pick_place")
 STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
 PRIVILEGED_DIM = 6  # block position (3, zeros in reach) and target position (3): a diagnostic, off by default
 # LIBERO-Plus's dimensions, in its table's column order; each has severity levels 1-3 (sim/perturbations.py).
@@ -49,7 +51,7 @@ class JepaWamFetchEnvConfig(EnvConfig):
     perturbation_level: int = 1
     # Appends the block's and the target's true positions to the state: a diagnostic of the action pathway
     # (can the policy act on what its state carries?), never used for the quickstart's results.
-    privileged_state: bool = False
+    privileged_state: bool = switch()
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -76,7 +78,7 @@ class JepaWamFetchEnvConfig(EnvConfig):
                 "privileged_state": self.privileged_state}
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        from .fetch_env import FetchLanguageEnv
+        from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv
 
         vector = gym.vector.AsyncVectorEnv if use_async_envs and n_envs > 1 else gym.vector.SyncVectorEnv
         extra = {"context": "forkserver"} if vector is gym.vector.AsyncVectorEnv else {}

@@ -9,6 +9,7 @@ stock radius (a visual change only) so that it spans a few pixels at ~100 px. `p
 applies one of LIBERO-Plus's seven robustness dimensions (sim/perturbations.py).
 """
 
+import importlib
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless software rendering; must precede the mujoco import
@@ -21,18 +22,10 @@ import numpy as np
 # gymnasium-robotics 1.4.2 prints a notice about its Adroit envs' rewards on import; these tasks use only Fetch.
 farama_notifications.notifications.pop("gymnasium_robotics", None)
 
-from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
-from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
-from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
-
 from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, state_dim
 from lerobot_policy_jepawam.sim.perturbations import Perturbation
+from lerobot_policy_jepawam.sim.tasks import TASKS
 
-TASKS = {
-    "reach": (MujocoFetchReachEnv, "reach the red target with the gripper"),
-    "push": (MujocoFetchPushEnv, "push the black block to the red target"),
-    "pick_place": (MujocoFetchPickAndPlaceEnv, "pick up the black block and place it at the red target"),
-}
 CAMERAS = {  # name: (azimuth, elevation, distance) around the table centre, in CAMERA_NAMES order
     "front": (180.0, -45.0, 0.85),
     "side": (90.0, -45.0, 0.9),
@@ -40,6 +33,12 @@ CAMERAS = {  # name: (azimuth, elevation, distance) around the table centre, in 
 assert tuple(CAMERAS) == CAMERA_NAMES
 LOOKAT = (1.3, 0.75, 0.45)
 EPISODE_LENGTH = 50
+
+
+def scene_class(task: str) -> type:
+    """The gymnasium-robotics env of `task`'s scene."""
+    module, name = TASKS[task].scene.rsplit(".", 1)
+    return getattr(importlib.import_module(f"gymnasium_robotics.envs.fetch.{module}"), name)
 
 
 def free_camera(pose: tuple[float, float, float]) -> mujoco.MjvCamera:
@@ -77,7 +76,8 @@ class FetchLanguageEnv(gym.Env):
 
     def _select(self, task: str) -> None:
         if task not in self._sims:
-            sim = self.perturbation.make_sim(TASKS[task][0]) if self.perturbation else TASKS[task][0]()
+            scene = scene_class(task)
+            sim = self.perturbation.make_sim(scene) if self.perturbation else scene()
             target = mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_SITE, "target0")
             sim.model.site_size[target] *= 2.0
             sim.model.vis.quality.offsamples = 0
@@ -85,7 +85,7 @@ class FetchLanguageEnv(gym.Env):
             self._renderers[task] = mujoco.Renderer(sim.model, self.image_size, self.image_size)
         self.current = task
         self.sim = self._sims[task]
-        self.task = self.task_description = TASKS[task][1]
+        self.task = self.task_description = TASKS[task].instruction
 
     # --- gym API -------------------------------------------------------------------------------
 

@@ -40,7 +40,7 @@ TRAINING_RANGE = 0.15  # Fetch's obj_range and target_range: ± metres around th
 LAYOUT_MARGIN = 0.04  # level L spawns at a Chebyshev distance in (0.15 + 0.04 (L-1), 0.15 + 0.04 L]
 TABLE_XY = ((1.08, 1.52), (0.43, 1.07))  # table top minus a 3 cm margin (the table is 1.3±0.25, 0.75±0.35)
 BLOCK_HALF = 0.025
-PARAPHRASES = {  # task: (level 1, level 2, level 3); none equals an instruction of fetch_env.TASKS
+PARAPHRASES = {  # task: (level 1, level 2, level 3); none equals an instruction of tasks.TASKS
     "reach": (
         ("move the gripper to the red target", "bring the gripper to the red marker",
          "touch the red goal with the hand"),

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Unpack
 
 import torch
-from huggingface_hub import ModelCard
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
@@ -31,25 +30,19 @@ from peft import PeftModel
 from safetensors.torch import load_model
 from torch import Tensor, nn
 
-from lerobot_policy_jepawam.compat.process_group_exit import hold_process_group_until_exit
-from lerobot_policy_jepawam.data.checkpoint_files import check_qwen_files, read_safetensors, save_atomically
-from lerobot_policy_jepawam.data.feature_cache import CONTENTS, FeatureCache, frame_index, open_checked
-from lerobot_policy_jepawam.data.statistics import use_global_statistics
+from lerobot_policy_jepawam.data.feature_cache import CONTENTS
+from lerobot_policy_jepawam.data.files import check_qwen_files, read_safetensors, save_atomically
 from lerobot_policy_jepawam.models.action_expert import FlowMatchingActionExpert
 from lerobot_policy_jepawam.models.predictor import SharedPredictor, load_qwen, save_qwen_files
-from lerobot_policy_jepawam.models.representation import (
-    encode_current,
-    transition_target,
-    warn_if_offset_exceeds_episodes,
-)
+from lerobot_policy_jepawam.models.representation import encode_current, transition_target
 from lerobot_policy_jepawam.models.transition_head import build_transition_head
 from lerobot_policy_jepawam.models.vjepa import build_encoder, load_pretrained
+from lerobot_policy_jepawam.policies.common import JepaPolicyMixin
 from lerobot_policy_jepawam.policies.jepa_wam.camera_frames import camera_frames
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.policies.jepa_wam.episode_noise import EpisodeNoise
 from lerobot_policy_jepawam.policies.jepa_wam.peft_fine_tuning import PeftFineTuning
 from lerobot_policy_jepawam.policies.jepa_wam.realtime_chunking import RealTimeChunking, RTCArguments
-from lerobot_policy_jepawam.policies.model_card import model_card
 
 logger = logging.getLogger(__name__)
 
@@ -195,7 +188,7 @@ def _return_freed_memory() -> None:
             ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
-class JepaWamPolicy(PeftFineTuning, RealTimeChunking, PreTrainedPolicy):
+class JepaWamPolicy(JepaPolicyMixin, PeftFineTuning, RealTimeChunking, PreTrainedPolicy):
     config_class = JepaWamConfig
     name = "jepa_wam"
     # Blocks to wrap one by one under FSDP (read by LeRobot > 0.6.1; harmless before).
@@ -204,14 +197,10 @@ class JepaWamPolicy(PeftFineTuning, RealTimeChunking, PreTrainedPolicy):
     def __init__(self, config: JepaWamConfig, dataset_stats=None, dataset_meta=None,
                  from_checkpoint_dir: str | None = None, **kwargs):
         super().__init__(config)
-        config.validate_features()
         if config.deploy_only and config.use_peft:
             raise ValueError("`deploy_only` merges Qwen's LoRA before LeRobot loads a PEFT adapter, which holds the "
                              "fine-tuned copy of that LoRA: drop `--policy.deploy_only` for a PEFT checkpoint.")
-        hold_process_group_until_exit()  # else a gloo run may hang on exit
-        self.config = config
-        if dataset_meta is not None:  # lerobot-train builds the processors from `dataset_meta.stats` next
-            use_global_statistics(dataset_meta)
+        self.init_policy(config, dataset_meta, world_model=config.transition_loss_weight > 0)
         # Decided once, for the device lerobot places the policy on (`config.device`).
         self.compute_dtype = compute_dtype(config, torch.device(config.device).type)
         self.model = JepaWamModel(config, from_checkpoint_dir, self.compute_dtype)
@@ -221,13 +210,9 @@ class JepaWamPolicy(PeftFineTuning, RealTimeChunking, PreTrainedPolicy):
         # both saved with the weights: a resumed run replays exactly, whatever else the loop draws.
         self.register_buffer("rng_seed", torch.tensor(torch.initial_seed() % 2**62, dtype=torch.long))
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
-        if dataset_meta is not None and config.transition_loss_weight > 0:
-            warn_if_offset_exceeds_episodes(config.future_offset, dataset_meta)
-        self._dataset_meta = dataset_meta
         if config.compile_model:
             for module in (self.model.encoder, self.model.predictor.llm, self.model.action_expert.model):
                 module.compile()  # in place: the state dict keeps its keys
-        self._feature_cache: FeatureCache | None = None  # opened on the first training batch that needs it
         self.init_rtc_processor()
         self._episode_noise = EpisodeNoise(config.chunk_size, config.action_dim)
         self.reset()
@@ -263,10 +248,6 @@ class JepaWamPolicy(PeftFineTuning, RealTimeChunking, PreTrainedPolicy):
 
     # --- training -------------------------------------------------------------------------------
 
-    def update(self) -> None:
-        """Called by lerobot-train after every optimizer step."""
-        self.train_step += 1
-
     @contextmanager
     def _step_rng(self):
         rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
@@ -286,7 +267,10 @@ class JepaWamPolicy(PeftFineTuning, RealTimeChunking, PreTrainedPolicy):
     def _forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         with_target = self.config.transition_loss_weight > 0
         if self.config.feature_cache:
-            z_t, target = self._cached_features(batch, with_target)
+            features = self.cached_features(batch, CONTENTS if with_target else ("current",),
+                                            lambda: self.model.encoder, self.config.camera_keys,
+                                            self.config.transition_target)
+            z_t, target = features["current"], features.get("target")
         else:
             images, future = camera_frames(self.config, batch)
             if with_target and future is None:
@@ -305,16 +289,6 @@ class JepaWamPolicy(PeftFineTuning, RealTimeChunking, PreTrainedPolicy):
         # Same keys on every step and rank (LeRobot reduces them across processes).
         logs = {name: losses[name].item() if name in losses else 0.0 for name in ("action_loss", "transition_loss")}
         return loss, logs
-
-    def _cached_features(self, batch: dict[str, Tensor], with_target: bool) -> tuple[Tensor, Tensor | None]:
-        index = frame_index(batch)
-        if self._feature_cache is None:
-            self._feature_cache = open_checked(self.config.feature_cache, self.model.encoder, self.config.camera_keys,
-                                               self.config.future_offset, CONTENTS if with_target else ("current",),
-                                               self._dataset_meta, transition_target=self.config.transition_target)
-        device = self.rng_seed.device
-        z_t = self._feature_cache.lookup("current", index, device)
-        return z_t, self._feature_cache.lookup("target", index, device) if with_target else None
 
     # --- deployment -----------------------------------------------------------------------------
 
@@ -339,9 +313,6 @@ class JepaWamPolicy(PeftFineTuning, RealTimeChunking, PreTrainedPolicy):
         return self._action_queue.popleft()
 
     # --- checkpoints ----------------------------------------------------------------------------
-
-    def generate_model_card(self, *args, **kwargs) -> ModelCard:
-        return model_card(self, *args, **kwargs)
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
         if self.config.deploy_only:  # Qwen's base weights now include LoRA, which a reload would add again

@@ -22,13 +22,22 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import OBS_STATE
 
-from lerobot_policy_jepawam.data.statistics import use_global_statistics
+from lerobot_policy_jepawam.data.statistics import pipeline_statistics
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
+
+
+class KeepsFeatures:
+    """A processor step that changes values only, never a feature's key, type or shape."""
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
 
 
 @ProcessorStepRegistry.register(name="jepa_wam_clamp_state")
 @dataclass
-class ClampStateStep(ObservationProcessorStep):
+class ClampStateStep(KeepsFeatures, ObservationProcessorStep):
     """Clamps the normalised `observation.state` to [-1, 1]: the policy never sees a state outside the range
     its statistics cover (the authors' `np.clip(normalised_state, -1, 1)`). A documented clamp: the global
     q01/q99 put about 2 % of a dimension's frames beyond it, by construction."""
@@ -37,11 +46,6 @@ class ClampStateStep(ObservationProcessorStep):
         if OBS_STATE in observation:
             observation[OBS_STATE] = observation[OBS_STATE].clamp(-1.0, 1.0)
         return observation
-
-    def transform_features(
-        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
-    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
-        return features
 
 
 def make_jepa_wam_pre_post_processors(
@@ -52,12 +56,7 @@ def make_jepa_wam_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """`dataset_meta`, where a caller passes it, gets global statistics first (lerobot-train does not pass it:
-    the policy corrects `dataset.meta.stats` in place before the processors are built)."""
-    if dataset_meta is not None:
-        use_global_statistics(dataset_meta)
-        dataset_stats = dataset_meta.stats
-    steps = make_default_policy_processor_steps(config, dataset_stats)
+    steps = make_default_policy_processor_steps(config, pipeline_statistics(dataset_stats, dataset_meta))
     return make_policy_processor_pipelines(
         input_steps=[steps.rename_observations, steps.add_batch_dim, steps.to_device, steps.normalize,
                      ClampStateStep()],

@@ -19,24 +19,10 @@ from collections.abc import Callable
 from typing import TypedDict
 
 import torch
-from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from torch import Tensor
 
 Velocity = Callable[[Tensor], Tensor]
-
-
-def make_rtc_processor(rtc_config: RTCConfig | None, chunk_size: int) -> RTCProcessor | None:
-    """The processor for `rtc_config` (None without one), refusing a horizon the chunk cannot cover."""
-    if rtc_config is None:
-        return None
-    if rtc_config.execution_horizon > chunk_size:
-        # The engine pads the leftover to `execution_horizon`, which LeRobot's processor cannot fit in a shorter chunk.
-        raise ValueError(
-            f"RTC `execution_horizon` ({rtc_config.execution_horizon}) exceeds the policy's `chunk_size` "
-            f"({chunk_size}): set `--inference.rtc.execution_horizon` (lerobot-rollout) or "
-            f"`--policy.rtc_config.execution_horizon` to at most {chunk_size}.")
-    return RTCProcessor(rtc_config)
 
 
 class PrefixGuidance:
@@ -62,18 +48,6 @@ class PrefixGuidance:
         return (-guided).to(x.dtype)
 
 
-def prefix_guidance(processor: RTCProcessor | None, prev_chunk_left_over: Tensor | None,
-                    inference_delay: int | None, execution_horizon: int | None) -> PrefixGuidance | None:
-    """The guidance for one `predict_action_chunk` call, or None where RTC is off or has nothing to follow (the
-    first chunk): the Euler loop then runs exactly as without RTC."""
-    if processor is None or not processor.rtc_config.enabled or prev_chunk_left_over is None:
-        return None
-    if inference_delay is None:
-        raise ValueError("RTC needs `inference_delay` (actions executed while this chunk is inferred) with "
-                         "`prev_chunk_left_over`")
-    return PrefixGuidance(processor, prev_chunk_left_over, inference_delay, execution_horizon)
-
-
 class RTCArguments(TypedDict, total=False):
     """What LeRobot's RTC engine passes to `predict_action_chunk` (pi05's `ActionSelectKwargs`)."""
 
@@ -93,8 +67,23 @@ class RealTimeChunking:
 
     def init_rtc_processor(self) -> None:
         """(Re)build the processor from `config.rtc_config`; lerobot-rollout calls this after setting it."""
-        self.rtc_processor = make_rtc_processor(self.config.rtc_config, self.config.chunk_size)
+        rtc_config, chunk_size = self.config.rtc_config, self.config.chunk_size
+        if rtc_config is not None and rtc_config.execution_horizon > chunk_size:
+            # The engine pads the leftover to `execution_horizon`, which a shorter chunk cannot hold.
+            raise ValueError(
+                f"RTC `execution_horizon` ({rtc_config.execution_horizon}) exceeds the policy's `chunk_size` "
+                f"({chunk_size}): set `--inference.rtc.execution_horizon` (lerobot-rollout) or "
+                f"`--policy.rtc_config.execution_horizon` to at most {chunk_size}.")
+        self.rtc_processor = None if rtc_config is None else RTCProcessor(rtc_config)
 
     def rtc_guidance(self, inference_delay: int | None = None, prev_chunk_left_over: Tensor | None = None,
                      execution_horizon: int | None = None) -> PrefixGuidance | None:
-        return prefix_guidance(self.rtc_processor, prev_chunk_left_over, inference_delay, execution_horizon)
+        """The guidance for one `predict_action_chunk` call, or None where RTC is off or has nothing to follow (the
+        first chunk): the Euler loop then runs exactly as without RTC."""
+        processor = self.rtc_processor
+        if processor is None or not processor.rtc_config.enabled or prev_chunk_left_over is None:
+            return None
+        if inference_delay is None:
+            raise ValueError("RTC needs `inference_delay` (actions executed while this chunk is inferred) with "
+                             "`prev_chunk_left_over`")
+        return PrefixGuidance(processor, prev_chunk_left_over, inference_delay, execution_horizon)

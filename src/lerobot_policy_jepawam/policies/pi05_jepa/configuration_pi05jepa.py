@@ -6,11 +6,14 @@ meaning, so `--policy.pretrained_path=lerobot/pi05_base` fills every pi05 weight
 """
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from draccus.parsers.encoding import encode, encode_choice, encode_dataclass
+from draccus.utils import is_choice_type
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
+from lerobot_policy_jepawam.compat import delta_queries
 from lerobot_policy_jepawam.models.vjepa import VJEPA_PRESETS
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
@@ -41,11 +44,13 @@ class PI05JepaConfig(PI05Config):
 
     # pi05's processor hard-codes this (gated) tokenizer; a local directory works offline.
     tokenizer_name: str = PALIGEMMA_TOKENIZER
-    # Builds pi05 at toy sizes (`tiny.tiny_pi05`) for CPU tests; pi05_base weights do not fit it.
-    tiny_backbones: bool = False
+    # 0.1.0 wrote a test hook, since removed, into every config.json as `"tiny_backbones": false`. draccus refuses
+    # unknown keys, so it is read past (nothing uses it; no flag sets it) and never written again (`_encode`).
+    tiny_backbones: bool = field(default=False, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         super().__post_init__()
+        delta_queries.install()  # made before the dataset: this run's action chunks come from their column
         if self.vjepa_teacher_preset not in VJEPA_PRESETS:
             raise ValueError(f"`vjepa_teacher_preset` must be one of {sorted(VJEPA_PRESETS)}, "
                              f"got {self.vjepa_teacher_preset!r}")
@@ -82,3 +87,14 @@ class PI05JepaConfig(PI05Config):
         # LeRobot 0.6.1 applies one list to every observation key; the pi05_jepa processor keeps only the
         # target cameras' t+δ frame and hands pi05 the rest at t. A feature cache holds the targets already.
         return None if self.feature_cache else [0, self.future_offset]
+
+
+@encode.register(PI05JepaConfig)
+def _encode(config: PI05JepaConfig, declared_type=None) -> dict:
+    """draccus' own encoding, as a `PreTrainedConfig` or as itself, less `tiny_backbones`."""
+    if is_choice_type(declared_type):
+        encoded = encode_choice(config, declared_type)
+    else:
+        encoded = encode_dataclass(config, declared_type)
+    encoded.pop("tiny_backbones")
+    return encoded

@@ -15,11 +15,9 @@ future tokens.
 """
 
 import logging
-from contextlib import nullcontext
 
 import torch
 import torch.nn.functional as F
-from huggingface_hub import ModelCard
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -28,16 +26,13 @@ from lerobot.utils.import_utils import require_package
 from safetensors.torch import load_file
 from torch import Tensor, nn
 
-from lerobot_policy_jepawam.compat.process_group_exit import hold_process_group_until_exit
-from lerobot_policy_jepawam.data.checkpoint_files import read_safetensors
-from lerobot_policy_jepawam.data.feature_cache import FeatureCache, frame_index, open_checked
-from lerobot_policy_jepawam.data.statistics import use_global_statistics
-from lerobot_policy_jepawam.models.representation import joint_target, warn_if_offset_exceeds_episodes
-from lerobot_policy_jepawam.models.vjepa import VJEPA_PRESETS, VJEPAEncoder, build_encoder, load_pretrained
-from lerobot_policy_jepawam.policies.model_card import model_card
+from lerobot_policy_jepawam.data.files import read_safetensors
+from lerobot_policy_jepawam.models.representation import joint_target
+from lerobot_policy_jepawam.models.transition_head import patch_cosine_distance
+from lerobot_policy_jepawam.models.vjepa import MLP, VJEPA_PRESETS, VJEPAEncoder, build_encoder, load_pretrained
+from lerobot_policy_jepawam.policies.common import JepaPolicyMixin
 from lerobot_policy_jepawam.policies.pi05_jepa.configuration_pi05jepa import PI05JepaConfig
 from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import future_key
-from lerobot_policy_jepawam.testing.tiny import tiny_pi05
 
 logger = logging.getLogger(__name__)
 
@@ -45,24 +40,21 @@ logger = logging.getLogger(__name__)
 NEW_KEY_PREFIXES = ("model.future_tokens", "model.spatial_head.", "train_step")
 
 
-class SpatialTargetHead(nn.Module):
+class SpatialTargetHead(MLP):
     """R_t (B, g², width) -> Ŷ (B, V·N, D): LayerNorm -> Linear -> GELU -> Linear per token, the g x g map
     bilinearly upsampled to the teacher's grid (8x8 -> 24x24 at full size). With V target cameras the last
     layer emits V·D channels, one D-slice per camera, in the camera order of the target."""
 
     def __init__(self, width: int, target_dim: int, num_cameras: int, grid: int, target_grid: int):
-        super().__init__()
+        # tanh: the authors' JAX `nnx.gelu` default
+        super().__init__(width, width, num_cameras * target_dim, approximate="tanh", norm=True)
         self.grid, self.target_grid, self.num_cameras, self.target_dim = grid, target_grid, num_cameras, target_dim
-        self.norm = nn.LayerNorm(width)
-        self.fc1 = nn.Linear(width, width)
-        self.act = nn.GELU(approximate="tanh")  # the authors' JAX `nnx.gelu` default
-        self.fc2 = nn.Linear(width, num_cameras * target_dim)
 
     def forward(self, hidden: Tensor) -> Tensor:
         b, n, _ = hidden.shape
         if n != self.grid**2:
             raise ValueError(f"expected {self.grid ** 2} future tokens, got {n}")
-        x = self.fc2(self.act(self.fc1(self.norm(hidden))))  # (B, g², V·D), row-major over the g x g map
+        x = super().forward(hidden)  # (B, g², V·D), row-major over the g x g map
         x = x.transpose(1, 2).reshape(b, -1, self.grid, self.grid)
         # align_corners=False is the half-pixel sampling of the authors' `jax.image.resize(method="linear")`.
         x = F.interpolate(x, size=(self.target_grid, self.target_grid), mode="bilinear", align_corners=False)
@@ -74,8 +66,7 @@ class PI05JepaPytorch(PI05Pytorch):
     """pi05's model plus the future tokens and the spatial head. `sample_actions` is inherited unchanged."""
 
     def __init__(self, config: PI05JepaConfig, rtc_processor=None):
-        with tiny_pi05() if config.tiny_backbones else nullcontext():
-            super().__init__(config, rtc_processor=rtc_processor)
+        super().__init__(config, rtc_processor=rtc_processor)
         width = self.paligemma_with_expert.paligemma.config.text_config.hidden_size
         self.future_tokens = nn.Parameter(torch.randn(config.num_future_tokens, width) * config.future_token_std)
         teacher = VJEPA_PRESETS[config.vjepa_teacher_preset]
@@ -147,7 +138,7 @@ class PI05JepaPytorch(PI05Pytorch):
         return F.mse_loss(u_t, v_t, reduction="none"), self.spatial_head(future_out)
 
 
-class PI05JepaPolicy(PI05Policy):
+class PI05JepaPolicy(JepaPolicyMixin, PI05Policy):
     config_class = PI05JepaConfig
     name = "pi05_jepa"
 
@@ -155,11 +146,7 @@ class PI05JepaPolicy(PI05Policy):
         # PI05Policy.__init__ less its hard-coded `PI05Pytorch`, so the model is built once.
         require_package("transformers", extra="pi")
         PreTrainedPolicy.__init__(self, config)
-        config.validate_features()
-        hold_process_group_until_exit()  # else a gloo run may hang on exit
-        self.config = config
-        if dataset_meta is not None:  # lerobot-train builds the processors from `dataset_meta.stats` next
-            use_global_statistics(dataset_meta)
+        self.init_policy(config, dataset_meta)
         self.init_rtc_processor()
         self.model = PI05JepaPytorch(config, rtc_processor=self.rtc_processor)
         if config.gradient_checkpointing:
@@ -170,19 +157,12 @@ class PI05JepaPolicy(PI05Policy):
         # dict, the optimizer or `.to()`. Only training builds it: up front when a dataset is given (lerobot-train),
         # so a bad checkpoint path fails before the first step, else at the first `forward`.
         self._teacher: tuple[VJEPAEncoder, ...] = ()
-        self._dataset_meta = dataset_meta
-        self._feature_cache: FeatureCache | None = None  # opened on the first training batch
         self.to(config.device)
         if dataset_meta is not None:
-            warn_if_offset_exceeds_episodes(config.future_offset, dataset_meta)
             self.teacher(torch.device("cpu" if config.feature_cache else config.device))
         self.reset()
 
     # --- training -------------------------------------------------------------------------------
-
-    def update(self) -> None:
-        """Called by lerobot-train after every optimizer step."""
-        self.train_step += 1
 
     def wm_weight(self) -> float:
         """λ(step) = wm_loss_weight · min(step / wm_warmup_steps, 1), as the authors' `scripts/train.py`."""
@@ -221,14 +201,10 @@ class PI05JepaPolicy(PI05Policy):
         return joint_target(self.teacher(current.device), current, future)
 
     def _cached_target(self, batch: dict[str, Tensor]) -> Tensor:
-        index = frame_index(batch)
-        device = self.train_step.device
-        if self._feature_cache is None:
-            self._feature_cache = open_checked(self.config.feature_cache, self.teacher(torch.device("cpu")),
-                                               self.config.target_cameras, self.config.future_offset, ("target",),
-                                               self._dataset_meta)
-            self._teacher = ()  # it was only needed to check the cache's weights hash
-        return self._feature_cache.lookup("target", index, device)
+        features = self.cached_features(batch, ("target",), lambda: self.teacher(torch.device("cpu")),
+                                        self.config.target_cameras)
+        self._teacher = ()  # it was only needed to check the cache's weights hash
+        return features["target"]
 
     def _check_single_frame(self, batch: dict[str, Tensor]) -> None:
         stacked = [key for key in self.config.image_features if key in batch and batch[key].ndim == 5]
@@ -250,7 +226,7 @@ class PI05JepaPolicy(PI05Policy):
 
         action_losses = action_losses[:, :, : self.config.output_features[ACTION].shape[0]]
         action_per_sample = action_losses.mean(dim=(1, 2))
-        wm_per_sample = (1 - F.cosine_similarity(prediction, target.float(), dim=-1)).mean(dim=1)
+        wm_per_sample = patch_cosine_distance(prediction, target, dim=1)
         weight = self.wm_weight()
         per_sample = action_per_sample + weight * wm_per_sample
         loss_dict = {
@@ -271,9 +247,6 @@ class PI05JepaPolicy(PI05Policy):
                          "(as the authors did), or use `--policy.type=pi05` for LoRA.")
 
     # --- checkpoints ----------------------------------------------------------------------------
-
-    def generate_model_card(self, *args, **kwargs) -> ModelCard:
-        return model_card(self, *args, **kwargs)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs) -> "PI05JepaPolicy":

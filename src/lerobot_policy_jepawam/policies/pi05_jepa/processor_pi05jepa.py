@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
 from lerobot.processor import (
@@ -28,8 +27,8 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import OBS_IMAGES
 
-from lerobot_policy_jepawam.data.statistics import use_global_statistics
-from lerobot_policy_jepawam.policies.jepa_wam.processor_jepawam import ClampStateStep
+from lerobot_policy_jepawam.data.statistics import pipeline_statistics
+from lerobot_policy_jepawam.policies.jepa_wam.processor_jepawam import ClampStateStep, KeepsFeatures
 from lerobot_policy_jepawam.policies.pi05_jepa.configuration_pi05jepa import PI05JepaConfig
 
 FUTURE_SUFFIX = ".future"
@@ -41,7 +40,7 @@ def future_key(camera: str) -> str:
 
 @ProcessorStepRegistry.register(name="pi05_jepa_split_future_frame")
 @dataclass
-class Pi05JepaSplitFutureFrameStep(ProcessorStep):
+class Pi05JepaSplitFutureFrameStep(KeepsFeatures, ProcessorStep):
     """(B, 2, ...) observations -> frame t under the same keys, and frame t+δ of `camera_keys` (None: every
     camera) under `<camera>.future`. Batches without a time axis (B, 3, H, W) pass unchanged."""
 
@@ -73,11 +72,6 @@ class Pi05JepaSplitFutureFrameStep(ProcessorStep):
     def get_config(self) -> dict[str, Any]:
         return {"camera_keys": self.camera_keys}
 
-    def transform_features(
-        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
-    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
-        return features
-
 
 Pipelines = tuple[
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
@@ -91,12 +85,8 @@ def make_pi05_jepa_pre_post_processors(
     dataset_meta: Any | None = None,
 ) -> Pipelines:
     """pi05's pipeline (`make_pi05_pre_post_processors`, step for step) with the future-frame split after
-    batching, the normalised state clamped to [-1, 1] and the tokenizer taken from `config.tokenizer_name`.
-    Statistics as in `make_jepa_wam_pre_post_processors`: global ones, from `dataset_meta` where given."""
-    if dataset_meta is not None:
-        use_global_statistics(dataset_meta)
-        dataset_stats = dataset_meta.stats
-    return _pipelines(config, dataset_stats, future_cameras=config.target_cameras)
+    batching, the normalised state clamped to [-1, 1] and the tokenizer taken from `config.tokenizer_name`."""
+    return _pipelines(config, pipeline_statistics(dataset_stats, dataset_meta), future_cameras=config.target_cameras)
 
 
 def write_pi05_jepa_processors(directory: str | Path, config: PI05JepaConfig | None = None) -> Path:

@@ -1,9 +1,10 @@
-"""A checkpoint directory's files as this package writes and reads them.
+"""Files as this package writes and reads them: whole or not at all.
 
-LeRobot writes `checkpoints/<step>/` in place and points `checkpoints/last` at it only once it is complete, so a
-run killed while saving leaves `last` on the previous checkpoint; this module makes the policy's own files
-(`config.json`, `model.safetensors`, `qwen/`) appear under their final names only when complete, and turns a
-damaged or incomplete directory into one error naming the file.
+Every file it writes appears under its final name only when complete (`write_atomically`), so a run killed while
+writing, or a rank reading what another writes, finds the old file or the new one. LeRobot writes
+`checkpoints/<step>/` in place and points `checkpoints/last` at it only once it is complete; `save_atomically` does
+the same for the policy's own files (`config.json`, `model.safetensors`, `qwen/`), and a damaged or incomplete
+checkpoint is refused in one error naming the file.
 """
 
 import os
@@ -15,7 +16,21 @@ from pathlib import Path
 from safetensors import SafetensorError
 
 STAGING_PREFIX = ".saving-"
+TEMPORARY = ".tmp"  # in the names that `write_atomically` writes first
 WEIGHTS = "model.safetensors"
+
+
+def write_atomically(path: Path, write: Callable[[Path], object]) -> None:
+    """`write(tmp)`, then rename `tmp` onto `path`. `tmp` is this process's own name (ranks of one run may race)
+    and keeps `path`'s suffix, which `np.save` would otherwise add."""
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}{TEMPORARY}{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:  # what a failed write left behind
+        if tmp.is_dir():
+            shutil.rmtree(tmp)
+        tmp.unlink(missing_ok=True)
 
 
 def save_atomically(directory: Path, write: Callable[[Path], None]) -> None:

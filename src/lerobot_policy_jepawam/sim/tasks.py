@@ -1,6 +1,12 @@
-"""Scripted experts for the Fetch language tasks. They read the simulator's ground truth
-(`FetchLanguageEnv.privileged_state`) and are stateless, so they recover from perturbed states —
-which is what DART-style noisy demonstrations need."""
+"""The Fetch language tasks (`TASKS`): each one's gymnasium-robotics scene, English instruction and scripted expert.
+
+The experts read the simulator's ground truth (`FetchLanguageEnv.privileged_state`) and are stateless, so they
+recover from perturbed states, which is what DART-style noisy demonstrations need. The scenes are named, not
+imported: sim/fetch_env.py loads them with the simulator.
+"""
+
+from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -54,8 +60,20 @@ def push(s: dict) -> np.ndarray:
     return np.append(move, 0.0)
 
 
-EXPERTS = {"reach": reach, "push": push, "pick_place": pick_place}
+class FetchTask(NamedTuple):
+    scene: str  # `<module>.<class>` in gymnasium_robotics.envs.fetch
+    instruction: str
+    expert: Callable[[dict], np.ndarray]
+
+
+TASKS = {
+    "reach": FetchTask("reach.MujocoFetchReachEnv", "reach the red target with the gripper", reach),
+    "push": FetchTask("push.MujocoFetchPushEnv", "push the black block to the red target", push),
+    "pick_place": FetchTask("pick_and_place.MujocoFetchPickAndPlaceEnv",
+                            "pick up the black block and place it at the red target", pick_place),
+}
+TASK_NAMES = tuple(TASKS)
 
 
 def expert_action(state: dict) -> np.ndarray:
-    return EXPERTS[state["task"]](state).astype(np.float32)
+    return TASKS[state["task"]].expert(state).astype(np.float32)
