@@ -28,12 +28,13 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetad
 from lerobot.utils.constants import ACTION
 from spread import spread
 
-from lerobot_policy_jepawam.cli.quickstart import QWEN_DIR, REPO_ID, VJEPA_FILE
+from lerobot_policy_jepawam.cli.quickstart import BENCHMARKS, QWEN_DIR, VJEPA_FILE
 from lerobot_policy_jepawam.compat.delta_queries import LEROBOT_QUERY, query_columns
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
 
 BIN = Path(sys.executable).parent
+REPO_ID = BENCHMARKS["jepawam_fetch"].repo_id
 # lerobot-train keeping LeRobot's own read, for the "released" rows: the jepa_wam config installs nothing, so the
 # spawned DataLoader worker, which unpickles the reader as LeRobot pickles it, keeps LeRobot's read too.
 TRAIN_RELEASED = """from lerobot_policy_jepawam.compat import delta_queries

@@ -248,8 +248,9 @@ def test_quickstart_refuses_policy_flags_it_cannot_pass_before_any_work():
 
 
 def test_quickstart_demo_counts_follow_its_tasks():
-    from lerobot_policy_jepawam.cli.quickstart import DEMOS_PER_TASK, QuickstartConfig, config, demos_per_task
+    from lerobot_policy_jepawam.cli.quickstart import BENCHMARKS, QuickstartConfig, config, demos_per_task
 
+    DEMOS_PER_TASK = BENCHMARKS["jepawam_fetch"].demos_per_task
     assert demos_per_task(QuickstartConfig()) == DEMOS_PER_TASK
     assert demos_per_task(QuickstartConfig(tasks="push")) == {"push": DEMOS_PER_TASK["push"]}
     assert demos_per_task(QuickstartConfig(tasks="reach,push", num_episodes="7")) == {"reach": 7, "push": 7}
@@ -309,6 +310,6 @@ def test_loss_plot_reads_steps_past_a_thousand(tmp_path, monkeypatch):
         return plot(ax, x, y, **kwargs)
 
     monkeypatch.setattr(matplotlib.axes.Axes, "plot", spy)
-    _plot_losses(log, 500, tmp_path / "loss.png")
+    _plot_losses(log, 500, tmp_path / "loss.png", "the Fetch tasks")
     assert plotted[0] == ([500, 1000, 1500, 2000], [0.05, 0.1, 0.15, 0.2])
     assert (tmp_path / "loss.png").stat().st_size > 0

@@ -213,3 +213,22 @@ def test_trained_at_128_px_then_evaluated_at_other_sizes(demos, backbones, tmp_p
         assert batch[OBS_IMAGE].shape == (1, 3, 480, 480)
         obs, *_ = env.step(postprocessor(policy.select_action(preprocessor(batch))).numpy())
     env.close()
+
+
+@pytest.mark.slow
+def test_quickstart_on_metaworld_smoke(tmp_path):
+    """`jepawam-quickstart --env.type=metaworld --smoke` on one task: demos through LeRobot's env, cache, train, and
+    both evaluations with the lerobot-eval flags results.json records."""
+    out = tmp_path / "qs"
+    log = _run([str(BIN / "jepawam-quickstart"), "--env.type=metaworld", "--smoke", f"--tasks={TASKS[1]}",
+                "--eval_episodes=1", f"--output_dir={out}"], tmp_path, timeout=900)
+    results = json.loads((out / "results.json").read_text())
+    assert results["eval_env_flags"] == ["--env.type=jepawam_metaworld", "--env.image_size=128",
+                                         "--env.shadow_size=0", "--eval.use_async_envs=true", f"--env.task={TASKS[1]}"]
+    assert set(results["success_pc"]["trained"]) == set(results["success_pc"]["untrained"]) == {TASKS[1]}
+    assert results["expert_success"] == {TASKS[1]: 1.0} and results["encoder"]["source"] == "random"
+    saved = json.loads((out / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert saved["camera_keys"] == [OBS_IMAGE] and (saved["chunk_size"], saved["future_offset"]) == (16, 32)
+    assert (out / "training_loss.png").stat().st_size > 0 and (out / f"rollout_{TASKS[1]}.mp4").is_file()
+    for noise in ("Traceback", "Creating Meta-World", "Building vec env"):
+        assert noise not in log, f"the quickstart's terminal shows {noise!r}"

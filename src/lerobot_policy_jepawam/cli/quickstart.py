@@ -3,10 +3,12 @@
     scripted demos (jepawam-demos) -> V-JEPA features (jepawam-cache) -> lerobot-train --policy.type=jepa_wam
     -> lerobot-eval
 
-on the embedded Fetch language tasks, and the same evaluation of the same policy before training, on the
-same seeds. No hub, no GPU: the backbones are tiny stand-ins in the official formats, a V-JEPA pretrained on the
-embedded tasks' frames (shipped; `--encoder=random` for a random one) and a random Qwen
-(`lerobot_policy_jepawam.testing.tiny`), V-JEPA frozen, Qwen trained fully (`--policy.preset=tiny`).
+on the embedded Fetch language tasks (`--env.type=jepawam_fetch`, the default) or on LeRobot's MetaWorld
+(`--env.type=metaworld`: its env and experts, rendered as `--env.type=jepawam_metaworld` renders by default, 128 px
+without shadows), and the same evaluation of the same policy before training, on the same seeds. No hub, no GPU:
+the backbones are tiny stand-ins in the official formats, a V-JEPA (on Fetch pretrained on its frames and shipped,
+on MetaWorld random) and a random Qwen (`lerobot_policy_jepawam.testing.tiny`), V-JEPA frozen, Qwen trained fully
+(`--policy.preset=tiny`).
 
 Writes to --output_dir: results.json (per-task success, trained vs untrained), training_loss.png (action
 and transition losses), rollout_<task>.mp4, and the logs, datasets and checkpoints behind them.
@@ -18,51 +20,111 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
 from lerobot_policy_jepawam.cli.common import fail, parse, saved_figure, switch
 from lerobot_policy_jepawam.sim.config import split_tasks
-from lerobot_policy_jepawam.sim.demos import episodes_per_task, record, video_backend
+from lerobot_policy_jepawam.sim.demos import episodes_per_task, record, record_metaworld, video_backend
 from lerobot_policy_jepawam.sim.tasks import TASK_NAMES, TASKS
 
-REPO_ID = "local/jepawam_fetch"
-IMAGE_SIZE = 96
 EVAL_SEED = 1000
 BIN = Path(sys.executable).parent
 QWEN_DIR, VJEPA_FILE = "qwen", "vjepa2_1_tiny.pt"  # under <output_dir>/backbones
-# Training samples frames: a reach is ~3 steps and a push ~20, so reach needs many more demonstrations.
-DEMOS_PER_TASK = {"reach": 1200, "push": 100, "pick_place": 100}
 # The stand-in V-JEPA pretrained by `jepawam-pretrain-encoder` on the embedded tasks' frames (README says how).
 PRETRAINED_ENCODER = Path(__file__).parents[1] / "assets" / "vjepa2_1_fetch_96.pt"
 Encoder = Literal["pretrained", "random"]  # named: draccus reads no `--help` comment beside a quoted annotation
+EncoderChoice = Literal["default", "pretrained", "random"]
+EnvType = Literal["jepawam_fetch", "metaworld"]
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    """What the quickstart does differently on each benchmark."""
+
+    repo_id: str
+    demos_per_task: dict[str, int]  # the default tasks and their demonstrations
+    image_size: int
+    eval_env_flags: tuple[str, ...]  # lerobot-eval's, beside --env.task
+    policy_flags: tuple[str, ...]  # ahead of the command line's own --policy.* flags, which may override them
+    encoder: Encoder
+
+
+BENCHMARKS = {
+    # Training samples frames: a reach is ~3 steps and a push ~20, so reach needs many more demonstrations.
+    "jepawam_fetch": Benchmark("local/jepawam_fetch", {"reach": 1200, "push": 100, "pick_place": 100}, 96,
+                               ("--env.type=jepawam_fetch", "--env.image_size=96", "--eval.use_async_envs=false"),
+                               (), "pretrained"),
+    # One easy, one medium and one hard task by LeRobot's grouping, 50 demonstrations each as its hub dataset has.
+    # At 80 fps a chunk of 16 is 0.2 s, re-planned every 8 steps; δ = 32 steps is 0.4 s, about half an expert's
+    # episode here (45-90 steps), where the MetaWorld preset's 1.55 s would outlast every one.
+    "metaworld": Benchmark("local/jepawam_metaworld", {"button-press-topdown-v3": 50, "sweep-into-v3": 50,
+                                                       "push-v3": 50}, 128,
+                           ("--env.type=jepawam_metaworld", "--env.image_size=128", "--env.shadow_size=0",
+                            "--eval.use_async_envs=true"),
+                           ("--policy.camera_keys=[observation.image]", "--policy.chunk_size=16",
+                            "--policy.n_action_steps=8", "--policy.future_offset=32"), "random"),
+}
+
+
+@dataclass
+class QuickstartEnv:
+    """The benchmark: `jepawam_fetch`, the embedded Fetch tasks, or `metaworld`, LeRobot's MetaWorld env and
+    experts, rendered at 128 px without shadows (`--env.type=jepawam_metaworld`'s default) for a CPU."""
+
+    type: EnvType = "jepawam_fetch"
 
 
 @dataclass
 class QuickstartConfig:
     """Scripted demos -> V-JEPA features -> lerobot-train -> lerobot-eval of the trained and the untrained policy on
-    the embedded Fetch tasks, on the CPU. Any other `--policy.<field>=<value>` goes to jepawam-cache and lerobot-train
-    (e.g. an ablation row's: --policy.transition_loss_weight=0 is the paper's "V-JEPA only")."""
+    the embedded Fetch tasks or on MetaWorld, on the CPU. Any other `--policy.<field>=<value>` goes to jepawam-cache and
+    lerobot-train (e.g. an ablation row's: --policy.transition_loss_weight=0 is the paper's "V-JEPA only")."""
 
     output_dir: Path = Path("outputs/quickstart")  # results.json, training_loss.png, rollouts, logs, data
     overwrite: bool = switch()  # replace an existing --output_dir
     smoke: bool = switch()  # 2 demos per task, 3 steps, 2 eval episodes (CI); flags given with it still apply
-    tasks: str = "reach,push,pick_place"  # a comma list
-    num_episodes: str = ""  # demos: one count, or one per task; empty: 1200 reach, 100 push, 100 pick_place
+    env: QuickstartEnv = field(default_factory=QuickstartEnv)
+    # A comma list; empty: reach,push,pick_place on Fetch, button-press-topdown-v3,sweep-into-v3,push-v3 on MetaWorld
+    tasks: str = ""
+    # Demos: one count, or one per task; empty: 1200 reach, 100 push, 100 pick_place on Fetch, 50 a task on MetaWorld
+    num_episodes: str = ""
     steps: int = 1500  # lerobot-train's
     batch_size: int = 32  # lerobot-train's
     eval_episodes: int = 20  # per task, for each policy
     seed: int = 1  # of the demos, a random encoder and training
-    # The stand-in V-JEPA: shipped pretrained on the embedded tasks' frames, or random. On reach with 8 flow draws
-    # they tie, with one the pretrained one led (README).
-    encoder: Encoder = "pretrained"
+    # The stand-in V-JEPA: shipped pretrained on the Fetch tasks' frames, or random; the default is the benchmark's,
+    # pretrained on Fetch (on reach with 8 flow draws they tie, with one the pretrained one led), random on MetaWorld.
+    encoder: EncoderChoice = "default"
 
     def __post_init__(self):
-        unknown = sorted(set(split_tasks(self.tasks)) - set(TASK_NAMES))
-        if unknown:
+        self.tasks = self.tasks or ",".join(self.benchmark.demos_per_task)
+        if self.encoder == "default":
+            self.encoder = self.benchmark.encoder
+        if self.on_metaworld:
+            from importlib.util import find_spec
+
+            from lerobot_policy_jepawam.sim.metaworld import metaworld_tasks
+
+            if find_spec("metaworld") is None:
+                raise ValueError("--env.type=metaworld needs MetaWorld: pip install lerobot_policy_jepawam[metaworld]")
+
+            try:  # groups spelt out, so each task is demonstrated, evaluated and reported alone
+                self.tasks = ",".join(metaworld_tasks(self.tasks))
+            except ValueError as err:
+                raise ValueError(str(err).replace("`env.task`", "--tasks")) from None
+        elif unknown := sorted(set(split_tasks(self.tasks)) - set(TASK_NAMES)):
             raise ValueError(f"unknown --tasks {unknown}; choose from {TASK_NAMES}")
         demos_per_task(self)  # a bad --num_episodes says so
+
+    @property
+    def on_metaworld(self) -> bool:
+        return self.env.type == "metaworld"
+
+    @property
+    def benchmark(self) -> Benchmark:
+        return BENCHMARKS[self.env.type]
 
 
 # `--smoke` is these flags, ahead of the command line's.
@@ -111,6 +173,11 @@ def _policy_flags(backbones: Path, more: list[str]) -> list[str]:
             "--policy.push_to_hub=false", *more]
 
 
+def eval_env_flags(cfg: QuickstartConfig) -> list[str]:
+    """lerobot-eval's env flags for this run's tasks, as results.json records them."""
+    return [*cfg.benchmark.eval_env_flags, f"--env.task={cfg.tasks}"]
+
+
 def check_policy_flags(flags: list[str]) -> str | None:
     """Why these pass-through flags cannot configure a jepa_wam policy, or None: checked before the demos run."""
     import dataclasses
@@ -153,7 +220,7 @@ def _write_encoder(path: Path, cfg: QuickstartConfig) -> dict:
     return {"source": cfg.encoder, "sha256": encoder_fingerprint(encoder)}
 
 
-def _write_untrained(out: Path, trained: Path, data: Path, seed: int) -> Path:
+def _write_untrained(out: Path, trained: Path, repo_id: str, data: Path, seed: int) -> Path:
     """The policy lerobot-train started from (the config it saved, the same seed), saved as a checkpoint."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
@@ -161,7 +228,7 @@ def _write_untrained(out: Path, trained: Path, data: Path, seed: int) -> Path:
     from lerobot.utils.random_utils import set_seed
 
     cfg = PreTrainedConfig.from_pretrained(trained)
-    meta = LeRobotDatasetMetadata(REPO_ID, root=data)
+    meta = LeRobotDatasetMetadata(repo_id, root=data)
     set_seed(seed)
     policy = make_policy(cfg, ds_meta=meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
@@ -174,15 +241,14 @@ def _evaluate(name: str, checkpoint: Path, cfg: QuickstartConfig) -> dict[str, f
     out = cfg.output_dir
     eval_dir = out / f"eval_{name}"
     _run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--policy.deploy_only=true",
-          "--env.type=jepawam_fetch", f"--env.task={cfg.tasks}", f"--env.image_size={IMAGE_SIZE}",
-          f"--eval.n_episodes={cfg.eval_episodes}", f"--eval.batch_size={min(cfg.eval_episodes, 10)}",
-          "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}",
+          *eval_env_flags(cfg), f"--eval.n_episodes={cfg.eval_episodes}",
+          f"--eval.batch_size={min(cfg.eval_episodes, 10)}", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}",
           f"--job_name=quickstart_{name}"], out / f"eval_{name}.log")
     info = json.loads((eval_dir / "eval_info.json").read_text())
     return {task: info["per_group"][task]["pc_success"] for task in split_tasks(cfg.tasks)}
 
 
-def _plot_losses(log: str, log_freq: int, path: Path) -> None:
+def _plot_losses(log: str, log_freq: int, path: Path, benchmark: str) -> None:
     # The n-th log line is step n * log_freq: the line's own "step:1K" is rounded to thousands.
     rows = [((n + 1) * log_freq, float(m[1]), float(m[2])) for n, m in
             enumerate(re.finditer(r"step:\S+ .*?action_loss:([0-9.]+) transition_loss:([0-9.]+)", log))]
@@ -194,13 +260,14 @@ def _plot_losses(log: str, log_freq: int, path: Path) -> None:
         ax.plot(steps, transition, label="transition loss (patch cosine)")
         ax.set_xlabel("optimizer step")
         ax.set_ylabel("loss")
-        ax.set_title("JEPA-WAM tiny on the Fetch language tasks")
+        ax.set_title(f"JEPA-WAM tiny on {benchmark}")
         ax.legend()
 
 
 def demos_per_task(cfg: QuickstartConfig) -> dict[str, int]:
     tasks = split_tasks(cfg.tasks)
-    return episodes_per_task(tasks, cfg.num_episodes or ",".join(str(DEMOS_PER_TASK[t]) for t in tasks))
+    default = cfg.benchmark.demos_per_task
+    return episodes_per_task(tasks, cfg.num_episodes or ",".join(str(default.get(t, 50)) for t in tasks))
 
 
 def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
@@ -208,20 +275,32 @@ def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
 
     from lerobot_policy_jepawam.testing.tiny import write_tiny_qwen
 
-    start, out = time.time(), cfg.output_dir
+    start, out, bench = time.time(), cfg.output_dir, cfg.benchmark
     transformers_logging.disable_progress_bar()  # writing and loading the stand-in Qwen: a bar per file
     backbones = out / "backbones"
-    write_tiny_qwen(backbones / QWEN_DIR, corpus=[task.instruction for task in TASKS.values()], hidden_size=128,
-                    init_std=0.3)
+    if cfg.on_metaworld:
+        from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+
+        corpus = list(TASK_DESCRIPTIONS.values())
+    else:
+        corpus = [task.instruction for task in TASKS.values()]
+    write_tiny_qwen(backbones / QWEN_DIR, corpus=corpus, hidden_size=128, init_std=0.3)
     encoder = _write_encoder(backbones / VJEPA_FILE, cfg)
+    policy_flags = [*bench.policy_flags, *policy_flags]
 
     data = out / "data"
     demos = demos_per_task(cfg)
-    expert = record(demos, REPO_ID, data, image_size=IMAGE_SIZE, video=False, seed=cfg.seed)
+    if cfg.on_metaworld:
+        from lerobot_policy_jepawam.sim.metaworld import JepaWamMetaworldEnvConfig
+
+        env_cfg = JepaWamMetaworldEnvConfig(task=cfg.tasks, image_size=bench.image_size)
+        expert = record_metaworld(env_cfg, demos, bench.repo_id, data, seed=cfg.seed)
+    else:
+        expert = record(demos, bench.repo_id, data, image_size=bench.image_size, video=False, seed=cfg.seed)
 
     # The frozen encoder runs once per frame here instead of twice per sample on every training step.
     features = out / "features"
-    dataset_flags = [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={data}",
+    dataset_flags = [f"--dataset.repo_id={bench.repo_id}", f"--dataset.root={data}",
                      f"--dataset.video_backend={video_backend()}"]
     _run([str(BIN / "jepawam-cache"), *_policy_flags(backbones, policy_flags), *dataset_flags,
           f"--cache_dir={features}", "--batch_size=64", "--num_workers=1"], out / "cache.log")
@@ -231,22 +310,24 @@ def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
                 f"--policy.feature_cache={features}", f"--steps={cfg.steps}", f"--batch_size={cfg.batch_size}",
                 f"--save_freq={cfg.steps}", f"--log_freq={log_freq}", "--num_workers=1",
                 f"--seed={cfg.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
-    _plot_losses(log, log_freq, out / "training_loss.png")
+    _plot_losses(log, log_freq, out / "training_loss.png", "MetaWorld" if cfg.on_metaworld else "the Fetch tasks")
     trained = train_dir / "checkpoints" / "last" / "pretrained_model"
-    untrained = _write_untrained(out / "untrained" / "pretrained_model", trained, data, cfg.seed)
+    untrained = _write_untrained(out / "untrained" / "pretrained_model", trained, bench.repo_id, data, cfg.seed)
 
     results = {"untrained": _evaluate("untrained", untrained, cfg), "trained": _evaluate("trained", trained, cfg)}
     for task in split_tasks(cfg.tasks):
         videos = sorted((out / "eval_trained" / "videos").glob(f"{task}_*/*.mp4"))
         if videos:
             shutil.copy(videos[0], out / f"rollout_{task}.mp4")
+    expert_key = "expert_success" if cfg.on_metaworld else "expert_success_with_dart_noise"
     summary = {"plan": asdict(cfg) | {"policy_flags": policy_flags}, "encoder": encoder, "demos_per_task": demos,
-               "expert_success_with_dart_noise": expert,
+               expert_key: expert, "eval_env_flags": eval_env_flags(cfg), "eval_seed": EVAL_SEED,
                "success_pc": results, "wall_minutes": round((time.time() - start) / 60, 1)}
     (out / "results.json").write_text(json.dumps(summary, indent=2, default=str))
-    print(f"\n{'task':<12}{'untrained':>11}{'trained':>9}   ({cfg.eval_episodes} episodes each, seed {EVAL_SEED})")
+    width = max(12, *(len(task) + 2 for task in split_tasks(cfg.tasks)))
+    print(f"\n{'task':<{width}}{'untrained':>11}{'trained':>9}   ({cfg.eval_episodes} episodes each, seed {EVAL_SEED})")
     for task in split_tasks(cfg.tasks):
-        print(f"{task:<12}{results['untrained'][task]:>10.0f}%{results['trained'][task]:>8.0f}%")
+        print(f"{task:<{width}}{results['untrained'][task]:>10.0f}%{results['trained'][task]:>8.0f}%")
     print(f"wall time {summary['wall_minutes']} min; outputs in {out}")
     return summary
 
