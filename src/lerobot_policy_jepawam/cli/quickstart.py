@@ -43,26 +43,27 @@ EnvType = Literal["jepawam_fetch", "metaworld"]
 class Benchmark:
     """What the quickstart does differently on each benchmark."""
 
+    name: str  # in the loss plot's title
     repo_id: str
     demos_per_task: dict[str, int]  # the default tasks and their demonstrations
-    image_size: int
-    eval_env_flags: tuple[str, ...]  # lerobot-eval's, beside --env.task
+    env_type: str  # lerobot-eval's --env.type
+    image_size: int  # of the demos' frames and lerobot-eval's
+    eval_env_flags: tuple[str, ...]  # lerobot-eval's others, beside --env.task
     policy_flags: tuple[str, ...]  # ahead of the command line's own --policy.* flags, which may override them
     encoder: Encoder
 
 
 BENCHMARKS = {
     # Training samples frames: a reach is ~3 steps and a push ~20, so reach needs many more demonstrations.
-    "jepawam_fetch": Benchmark("local/jepawam_fetch", {"reach": 1200, "push": 100, "pick_place": 100}, 96,
-                               ("--env.type=jepawam_fetch", "--env.image_size=96", "--eval.use_async_envs=false"),
-                               (), "pretrained"),
+    "jepawam_fetch": Benchmark("the Fetch tasks", "local/jepawam_fetch",
+                               {"reach": 1200, "push": 100, "pick_place": 100},
+                               "jepawam_fetch", 96, ("--eval.use_async_envs=false",), (), "pretrained"),
     # One easy, one medium and one hard task by LeRobot's grouping, 50 demonstrations each as its hub dataset has.
     # At 80 fps a chunk of 16 is 0.2 s, re-planned every 8 steps; δ = 32 steps is 0.4 s, about half an expert's
     # episode here (45-90 steps), where the MetaWorld preset's 1.55 s would outlast every one.
-    "metaworld": Benchmark("local/jepawam_metaworld", {"button-press-topdown-v3": 50, "sweep-into-v3": 50,
-                                                       "push-v3": 50}, 128,
-                           ("--env.type=jepawam_metaworld", "--env.image_size=128", "--env.shadow_size=0",
-                            "--eval.use_async_envs=true"),
+    "metaworld": Benchmark("MetaWorld", "local/jepawam_metaworld", {"button-press-topdown-v3": 50, "sweep-into-v3": 50,
+                                                                    "push-v3": 50},
+                           "jepawam_metaworld", 128, ("--env.shadow_size=0", "--eval.use_async_envs=true"),
                            ("--policy.camera_keys=[observation.image]", "--policy.chunk_size=16",
                             "--policy.n_action_steps=8", "--policy.future_offset=32"), "random"),
 }
@@ -175,7 +176,9 @@ def _policy_flags(backbones: Path, more: list[str]) -> list[str]:
 
 def eval_env_flags(cfg: QuickstartConfig) -> list[str]:
     """lerobot-eval's env flags for this run's tasks, as results.json records them."""
-    return [*cfg.benchmark.eval_env_flags, f"--env.task={cfg.tasks}"]
+    bench = cfg.benchmark
+    return [f"--env.type={bench.env_type}", f"--env.image_size={bench.image_size}", *bench.eval_env_flags,
+            f"--env.task={cfg.tasks}"]
 
 
 def check_policy_flags(flags: list[str]) -> str | None:
@@ -310,7 +313,7 @@ def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
                 f"--policy.feature_cache={features}", f"--steps={cfg.steps}", f"--batch_size={cfg.batch_size}",
                 f"--save_freq={cfg.steps}", f"--log_freq={log_freq}", "--num_workers=1",
                 f"--seed={cfg.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
-    _plot_losses(log, log_freq, out / "training_loss.png", "MetaWorld" if cfg.on_metaworld else "the Fetch tasks")
+    _plot_losses(log, log_freq, out / "training_loss.png", bench.name)
     trained = train_dir / "checkpoints" / "last" / "pretrained_model"
     untrained = _write_untrained(out / "untrained" / "pretrained_model", trained, bench.repo_id, data, cfg.seed)
 
