@@ -264,13 +264,33 @@ def test_quickstart_reads_flags_as_users_type_them_and_refuses_bad_ones_in_a_lin
                                 "--policy.transition_loss_weight=0", "--output_dir=elsewhere"])
     assert (cfg.smoke, cfg.steps, cfg.eval_episodes, cfg.encoder, cfg.overwrite) == (True, 5, 2, "random", True)
     assert cfg.output_dir == Path("elsewhere") and policy_flags == ["--policy.transition_loss_weight=0"]
-    refused = {"--steps=x": "--steps: invalid literal", "--encoder=big": "--encoder: invalid choice",
+    refused = {"--steps=x": "--steps: invalid literal", "--encoder=big": "--encoder=big: neither",
                "--tasks=fly": "unknown --tasks", "--num_episodes=1,2": "`num_episodes`",
                "--policy.device=cuda": "--policy.device is set", "--stepz=3": "unrecognized arguments: --stepz"}
     for flag, reason in refused.items():
         with pytest.raises(SystemExit) as exited:
             config([flag])
         assert reason in exited.value.code and "\n" not in exited.value.code, flag
+
+
+def test_quickstart_encoder_may_be_a_pretrained_file_of_its_preset_and_nothing_else(tmp_path):
+    from lerobot_policy_jepawam.cli.quickstart import _write_encoder, config
+
+    mine, other = tmp_path / "mine.pt", tmp_path / "other.pt"
+    write_tiny_vjepa(mine, preset="vit_tiny_96", seed=3)
+    cfg, _ = config([f"--encoder={mine}"])
+    written = tmp_path / "backbones" / "vjepa.pt"
+    record = _write_encoder(written, cfg)
+    assert record["source"] == str(mine) and written.read_bytes() == mine.read_bytes()
+    encoder = build_encoder("vit_tiny_96")
+    load_pretrained(encoder, str(mine))
+    assert record["sha256"] == encoder_fingerprint(encoder)
+
+    write_tiny_vjepa(other, preset="vit_tiny", seed=3)  # 16-px patches, not the quickstart's 8
+    cfg, _ = config([f"--encoder={other}"])
+    with pytest.raises(SystemExit) as exited:
+        _write_encoder(tmp_path / "elsewhere" / "vjepa.pt", cfg)
+    assert f"--encoder={other} does not load" in exited.value.code and "\n" not in exited.value.code
 
 
 # The console scripts whose parsing is LeRobot's (cli/common.py), each with a field its `--help` must list.

@@ -32,10 +32,8 @@ from lerobot_policy_jepawam.sim.tasks import TASK_NAMES, TASKS
 EVAL_SEED = 1000
 BIN = Path(sys.executable).parent
 QWEN_DIR, VJEPA_FILE = "qwen", "vjepa2_1_tiny.pt"  # under <output_dir>/backbones
-# The stand-in V-JEPA pretrained by `jepawam-pretrain-encoder` on the embedded tasks' frames (README says how).
+# The stand-in V-JEPA pretrained by `jepawam-pretrain-encoder` on the Fetch tasks' frames (docs/results.md says how).
 PRETRAINED_ENCODER = Path(__file__).parents[1] / "assets" / "vjepa2_1_fetch_96.pt"
-Encoder = Literal["pretrained", "random"]  # named: draccus reads no `--help` comment beside a quoted annotation
-EncoderChoice = Literal["default", "pretrained", "random"]
 EnvType = Literal["jepawam_fetch", "metaworld"]
 
 
@@ -50,7 +48,7 @@ class Benchmark:
     image_size: int  # of the demos' frames and lerobot-eval's
     eval_env_flags: tuple[str, ...]  # lerobot-eval's others, beside --env.task
     policy_flags: tuple[str, ...]  # ahead of the command line's own --policy.* flags, which may override them
-    encoder: Encoder
+    encoder: Literal["pretrained", "random"]  # the default --encoder
 
 
 BENCHMARKS = {
@@ -95,14 +93,16 @@ class QuickstartConfig:
     batch_size: int = 32  # lerobot-train's
     eval_episodes: int = 20  # per task, for each policy
     seed: int = 1  # of the demos, a random encoder and training
-    # The stand-in V-JEPA: shipped pretrained on the Fetch tasks' frames, or random; the default is the benchmark's,
-    # pretrained on Fetch (on reach with 8 flow draws they tie, with one the pretrained one led), random on MetaWorld.
-    encoder: EncoderChoice = "default"
+    # The stand-in V-JEPA (vit_tiny_96): `pretrained` (shipped, pretrained on the Fetch tasks' frames), `random`, or
+    # a file from jepawam-pretrain-encoder; `default` is pretrained on Fetch, random on MetaWorld (docs say why).
+    encoder: str = "default"
 
     def __post_init__(self):
         self.tasks = self.tasks or ",".join(self.benchmark.demos_per_task)
         if self.encoder == "default":
             self.encoder = self.benchmark.encoder
+        elif self.encoder not in ("pretrained", "random") and not Path(self.encoder).is_file():
+            raise ValueError(f"--encoder={self.encoder}: neither `pretrained`, `random` nor a file")
         if self.on_metaworld:
             from importlib.util import find_spec
 
@@ -213,13 +213,17 @@ def _write_encoder(path: Path, cfg: QuickstartConfig) -> dict:
     from lerobot_policy_jepawam.models.vjepa import build_encoder, load_pretrained
     from lerobot_policy_jepawam.testing.tiny import write_tiny_vjepa
 
-    if cfg.encoder == "pretrained":
-        path.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(PRETRAINED_ENCODER, path)
-    else:
+    if cfg.encoder == "random":
         write_tiny_vjepa(path, preset="vit_tiny_96", seed=cfg.seed)
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(PRETRAINED_ENCODER if cfg.encoder == "pretrained" else cfg.encoder, path)
     encoder = build_encoder("vit_tiny_96")
-    load_pretrained(encoder, str(path))
+    try:
+        load_pretrained(encoder, str(path))
+    except ValueError:
+        fail(f"--encoder={cfg.encoder} does not load into the quickstart's stand-in; write it with "
+             "jepawam-pretrain-encoder --vjepa_preset=vit_tiny_96")
     return {"source": cfg.encoder, "sha256": encoder_fingerprint(encoder)}
 
 
