@@ -1,5 +1,5 @@
 """The benchmarks end to end on tiny models: latency (every row built in a process of its own) and the training
-step with and without the feature cache, timed and written out."""
+step with and without the feature cache, timed and written out; and the training-loss figure's reading of a log."""
 
 import json
 import os
@@ -125,3 +125,21 @@ def test_tiny_train_step_benchmark(tmp_path):
     assert row["ratio"] == pytest.approx(row["cached"]["median_s"] / row["on_the_fly"]["median_s"])
     assert row["on_the_fly"]["gflop"] > row["cached"]["gflop"] > 0  # the cache removes the V-JEPA passes
     assert row["flop_ratio"] == pytest.approx(row["cached"]["gflop"] / row["on_the_fly"]["gflop"])
+
+
+def test_training_losses_figure_places_each_record_at_its_step(tmp_path, monkeypatch):
+    """lerobot-train prints step 1025 as "step:1K"; the figure's steps come from the record's index instead."""
+    monkeypatch.syspath_prepend(SCRIPT.parent)
+    from training_losses import losses
+
+    lines = [f"INFO ot_train.py:641 step:{'1K' if n >= 1000 else n} smpl:1 ep:1 epch:0.1 loss:{1 / n:.3f} grdn:1.0 "
+             f"lr:1e-04 action_loss:{0.5 / n:.3f} transition_loss:0.100" for n in range(500, 1501, 500)]
+    log = "\n".join(["{'log_freq': 500, 'steps': 1500}", *lines])
+    steps, terms = losses(log)
+    assert steps == [500, 1000, 1500]
+    assert terms == {"loss": [0.002, 0.001, 0.001], "action_loss": [0.001, 0.001, 0.0],
+                     "transition_loss": [0.1, 0.1, 0.1]}
+    (tmp_path / "a.log").write_text(log)
+    _run([sys.executable, str(SCRIPT.parent / "training_losses.py"), f"--output={tmp_path / 'fig.png'}",
+          f"run a={tmp_path / 'a.log'}"], timeout=120)
+    assert (tmp_path / "fig.png").stat().st_size > 0

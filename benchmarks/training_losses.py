@@ -1,0 +1,54 @@
+"""Several `lerobot-train` runs' training losses in one figure, a panel per run (docs/metaworld.md's rows).
+
+    python benchmarks/training_losses.py --output docs/metaworld_losses.png \
+        "jepa_wam=outputs/quickstart_metaworld/train.log" "ACT=outputs/metaworld_act/train.log"
+
+Each panel draws every loss its run logs (`loss`, and jepa_wam's `action_loss` and `transition_loss`) on a log
+scale, against the optimizer step: a log's n-th record is step n × its `log_freq`, since lerobot-train prints step
+1025 as "step:1K".
+"""
+
+import argparse
+import re
+from pathlib import Path
+
+from lerobot_policy_jepawam.cli.common import saved_figure
+
+RECORD = re.compile(r"step:\S+ .*? loss:[0-9.]+.*")
+TERM = re.compile(r"\b((?:\w+_)?loss):([0-9.]+)")
+
+
+def losses(log: str) -> tuple[list[int], dict[str, list[float]]]:
+    """The steps of a lerobot-train log's records and each loss term's value at them."""
+    log_freq = int(re.search(r"'log_freq': (\d+)", log)[1])
+    records = [dict((name, float(value)) for name, value in TERM.findall(m[0])) for m in RECORD.finditer(log)]
+    if not records:
+        raise ValueError("no training records with a loss in the log")
+    steps = [(n + 1) * log_freq for n in range(len(records))]
+    return steps, {name: [record[name] for record in records] for name in records[0]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("runs", nargs="+", help="NAME=LOG: a panel's title and its lerobot-train log")
+    parser.add_argument("--output", type=Path, required=True)
+    args = parser.parse_args()
+    if bad := [run for run in args.runs if "=" not in run]:
+        parser.error(f"{bad[0]!r}: give each run as NAME=LOG")
+    runs = [run.split("=", 1) for run in args.runs]
+    with saved_figure(args.output, figsize=(3.2 * len(runs), 3.2), ncols=len(runs),
+                      squeeze=False) as (_, axes):
+        for ax, (name, path) in zip(axes[0], runs, strict=True):
+            steps, terms = losses(Path(path).read_text())
+            for term, values in terms.items():
+                ax.plot(steps, values, label=term)
+            ax.set_yscale("log")
+            ax.set_title(name, fontsize=9)
+            ax.set_xlabel("optimizer step")
+            ax.legend(fontsize=7)
+        axes[0][0].set_ylabel("training loss")
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
