@@ -30,18 +30,19 @@ def losses(log: str) -> tuple[list[int], dict[str, list[float]]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("runs", nargs="+", help="NAME=LOG: a panel's title and its lerobot-train log")
+    parser.add_argument("runs", nargs="+", help="NAME=LOG: a panel's title and its lerobot-train log (the last =)")
     parser.add_argument("--output", type=Path, required=True)
     args = parser.parse_args()
     if bad := [run for run in args.runs if "=" not in run]:
         parser.error(f"{bad[0]!r}: give each run as NAME=LOG")
-    runs = [run.split("=", 1) for run in args.runs]
+    runs = [run.rsplit("=", 1) for run in args.runs]
     with saved_figure(args.output, figsize=(3.2 * len(runs), 3.2), ncols=len(runs),
                       squeeze=False) as (_, axes):
         for ax, (name, path) in zip(axes[0], runs, strict=True):
             steps, terms = losses(Path(path).read_text())
             for term, values in terms.items():
-                ax.plot(steps, values, label=term)
+                if any(values):  # λ_wm = 0 logs a transition loss of 0 it never computed
+                    ax.plot(steps, values, label=term)
             ax.set_yscale("log")
             ax.set_title(name, fontsize=9)
             ax.set_xlabel("optimizer step")
