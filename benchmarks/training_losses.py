@@ -13,19 +13,15 @@ import re
 from pathlib import Path
 
 from lerobot_policy_jepawam.cli.common import saved_figure
-
-RECORD = re.compile(r"step:\S+ .*? loss:[0-9.]+.*")
-TERM = re.compile(r"\b((?:\w+_)?loss):([0-9.]+)")
+from lerobot_policy_jepawam.cli.quickstart import logged_losses
 
 
 def losses(log: str) -> tuple[list[int], dict[str, list[float]]]:
-    """The steps of a lerobot-train log's records and each loss term's value at them."""
-    log_freq = int(re.search(r"'log_freq': (\d+)", log)[1])
-    records = [dict((name, float(value)) for name, value in TERM.findall(m[0])) for m in RECORD.finditer(log)]
-    if not records:
+    """The steps of a lerobot-train log's records and each loss term's value at them, at the log's own log_freq."""
+    steps, terms = logged_losses(log, int(re.search(r"'log_freq': (\d+)", log)[1]))
+    if not steps:
         raise ValueError("no training records with a loss in the log")
-    steps = [(n + 1) * log_freq for n in range(len(records))]
-    return steps, {name: [record[name] for record in records] for name in records[0]}
+    return steps, terms
 
 
 def main() -> None:

@@ -255,16 +255,23 @@ def _evaluate(name: str, checkpoint: Path, cfg: QuickstartConfig) -> dict[str, f
     return {task: info["per_group"][task]["pc_success"] for task in split_tasks(cfg.tasks)}
 
 
+def logged_losses(log: str, log_freq: int) -> tuple[list[int], dict[str, list[float]]]:
+    """The steps of a lerobot-train log's records and each loss term's value at them (`loss`, and jepa_wam's
+    `action_loss` and `transition_loss`). The n-th record is step n * log_freq: its own "step:1K" is rounded to
+    thousands."""
+    records = [dict((name, float(value)) for name, value in re.findall(r"\b((?:\w+_)?loss):([0-9.]+)", m[0]))
+               for m in re.finditer(r"step:\S+ .*? loss:[0-9.]+.*", log)]
+    steps = [(n + 1) * log_freq for n in range(len(records))]
+    return steps, {name: [record[name] for record in records] for name in records[0]} if records else {}
+
+
 def _plot_losses(log: str, log_freq: int, path: Path, benchmark: str) -> None:
-    # The n-th log line is step n * log_freq: the line's own "step:1K" is rounded to thousands.
-    rows = [((n + 1) * log_freq, float(m[1]), float(m[2])) for n, m in
-            enumerate(re.finditer(r"step:\S+ .*?action_loss:([0-9.]+) transition_loss:([0-9.]+)", log))]
-    if not rows:
+    steps, terms = logged_losses(log, log_freq)
+    if not steps:
         return
-    steps, action, transition = zip(*rows)
     with saved_figure(path, figsize=(6, 3.5)) as (_, ax):
-        ax.plot(steps, action, label="action loss (flow matching)")
-        ax.plot(steps, transition, label="transition loss (patch cosine)")
+        ax.plot(steps, terms["action_loss"], label="action loss (flow matching)")
+        ax.plot(steps, terms["transition_loss"], label="transition loss (patch cosine)")
         ax.set_xlabel("optimizer step")
         ax.set_ylabel("loss")
         ax.set_title(f"JEPA-WAM tiny on {benchmark}")
