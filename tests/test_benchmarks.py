@@ -143,3 +143,43 @@ def test_training_losses_figure_places_each_record_at_its_step(tmp_path, monkeyp
     _run([sys.executable, str(SCRIPT.parent / "training_losses.py"), f"--output={tmp_path / 'fig.png'}",
           f"run a={tmp_path / 'a.log'}"], timeout=120)
     assert (tmp_path / "fig.png").stat().st_size > 0
+
+
+def test_mt10_benchmark_resumes_and_tabulates_what_is_evaluated(tmp_path, monkeypatch):
+    """The MT10 driver's pieces that decide its table: a row's time per step from its calibration log, each task's
+    evaluation kept and not rerun, and per task, group and overall successes with Wilson intervals."""
+    monkeypatch.syspath_prepend(SCRIPT.parent)
+    import metaworld_mt10 as mt10
+
+    stamps = ["12:00:00", "12:00:09", "12:00:11", "12:00:13"]  # the first record holds the start-up
+    log = "\n".join(f"INFO 2026-12-21 {t} ot_train.py:641 step:{5 * (n + 1)} smpl:8 loss:1.0 grdn:1.0"
+                    for n, t in enumerate(stamps))
+    assert mt10.seconds_per_step(log, 5) == pytest.approx(0.4)
+    with pytest.raises(ValueError, match="fewer than three"):
+        mt10.seconds_per_step(log.splitlines()[0], 5)
+
+    calls = []
+    assert mt10.done(tmp_path / "stage.json", lambda: calls.append(1) or {"k": 1}) == {"k": 1}
+    assert mt10.done(tmp_path / "stage.json", lambda: calls.append(1) or {"k": 2}) == {"k": 1}
+    assert calls == [1]
+
+    def evaluated(row, task, wins):
+        out = tmp_path / row / "eval" / task
+        out.mkdir(parents=True)
+        metrics = {"successes": [True] * wins + [False] * (50 - wins)}
+        (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}]}))
+
+    evaluated("act", "reach-v3", 25)
+    evaluated("act", "push-v3", 0)
+    evaluated("jepa_wam", "reach-v3", 50)
+    # No checkpoint exists: a task already evaluated is read back, never run again.
+    assert sum(mt10.evaluate("act", "reach-v3", tmp_path)["per_task"][0]["metrics"]["successes"]) == 25
+    (tmp_path / "act" / "train.json").write_text(json.dumps(
+        {"steps": 1200, "calibrated_s_per_step": 2.1, "train_minutes": 44.0, "flags": ["--policy.type=act"]}))
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:]
+            for line in mt10.table(tmp_path, ["act", "jepa_wam"], ["reach-v3", "push-v3"]).splitlines()
+            if line.startswith("| ")}
+    assert rows["reach-v3 (easy)"] == ["25 / 50, 50 % [37–63]", "50 / 50, 100 % [93–100] |"]
+    assert rows["**hard**"] == ["0 / 50, 0 % [0–7]", "not yet |"]
+    assert rows["**all tasks**"] == ["25 / 100, 25 % [18–34]", "not yet |"]
+    assert rows["act"] == ["1200", "8", "44.0 min", "2.1 |"]

@@ -220,7 +220,7 @@ def test_quickstart_smoke_runs_end_to_end(tmp_path, monkeypatch):
 
 
 def test_quickstart_terminal_shows_progress_and_errors_not_library_noise(tmp_path):
-    from lerobot_policy_jepawam.cli.quickstart import _run, _shown
+    from lerobot_policy_jepawam.cli.quickstart import _shown, run_cli
 
     step = "INFO 2026-12-15 21:14:42 ot_train.py:641 step:3 smpl:12 loss:2.503"
     assert _shown("Training:  10%|#  | 3/30 " + step + "\n") == step  # behind a progress bar
@@ -233,7 +233,7 @@ def test_quickstart_terminal_shows_progress_and_errors_not_library_noise(tmp_pat
 
     failing = [sys.executable, "-c", "import sys; print('last words'); sys.exit(3)"]
     with pytest.raises(SystemExit, match="(?s)command failed \\(3\\).*last words"):
-        _run(failing, tmp_path / "failing.log")
+        run_cli(failing, tmp_path / "failing.log")
 
 
 def test_quickstart_refuses_policy_flags_it_cannot_pass_before_any_work():

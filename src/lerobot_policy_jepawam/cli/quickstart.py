@@ -148,7 +148,7 @@ def _shown(line: str) -> str | None:
     return None
 
 
-def _run(cmd: list[str], log: Path) -> str:
+def run_cli(cmd: list[str], log: Path) -> str:
     """Run a CLI, echo its progress and keep all its output in `log`; a failure shows the output's last lines."""
     print("$", " ".join(cmd), flush=True)
     lines = []
@@ -168,17 +168,16 @@ def _run(cmd: list[str], log: Path) -> str:
 OWN_FLAGS = ("type", "preset", "qwen_model", "vjepa_checkpoint", "device", "push_to_hub", "feature_cache")
 
 
-def _policy_flags(backbones: Path, more: list[str]) -> list[str]:
+def jepa_wam_flags(backbones: Path, more: list[str]) -> list[str]:
     return ["--policy.type=jepa_wam", "--policy.preset=tiny", f"--policy.qwen_model={backbones / QWEN_DIR}",
             f"--policy.vjepa_checkpoint={backbones / VJEPA_FILE}", "--policy.device=cpu",
             "--policy.push_to_hub=false", *more]
 
 
-def eval_env_flags(cfg: QuickstartConfig) -> list[str]:
-    """lerobot-eval's env flags for this run's tasks, as results.json records them."""
-    bench = cfg.benchmark
+def eval_env_flags(bench: Benchmark, tasks: str) -> list[str]:
+    """lerobot-eval's env flags for `tasks` on `bench`, as results.json records them."""
     return [f"--env.type={bench.env_type}", f"--env.image_size={bench.image_size}", *bench.eval_env_flags,
-            f"--env.task={cfg.tasks}"]
+            f"--env.task={tasks}"]
 
 
 def check_policy_flags(flags: list[str]) -> str | None:
@@ -247,10 +246,11 @@ def _write_untrained(out: Path, trained: Path, repo_id: str, data: Path, seed: i
 def _evaluate(name: str, checkpoint: Path, cfg: QuickstartConfig) -> dict[str, float]:
     out = cfg.output_dir
     eval_dir = out / f"eval_{name}"
-    _run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--policy.deploy_only=true",
-          *eval_env_flags(cfg), f"--eval.n_episodes={cfg.eval_episodes}",
-          f"--eval.batch_size={min(cfg.eval_episodes, 10)}", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}",
-          f"--job_name=quickstart_{name}"], out / f"eval_{name}.log")
+    run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
+             "--policy.deploy_only=true", *eval_env_flags(cfg.benchmark, cfg.tasks),
+             f"--eval.n_episodes={cfg.eval_episodes}", f"--eval.batch_size={min(cfg.eval_episodes, 10)}",
+             f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}", f"--job_name=quickstart_{name}"],
+            out / f"eval_{name}.log")
     info = json.loads((eval_dir / "eval_info.json").read_text())
     return {task: info["per_group"][task]["pc_success"] for task in split_tasks(cfg.tasks)}
 
@@ -284,14 +284,14 @@ def demos_per_task(cfg: QuickstartConfig) -> dict[str, int]:
     return episodes_per_task(tasks, cfg.num_episodes or ",".join(str(default.get(t, 50)) for t in tasks))
 
 
-def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
+def write_backbones(backbones: Path, cfg: QuickstartConfig) -> dict:
+    """The stand-in Qwen, its vocabulary the benchmark's instructions, and V-JEPA -> what results.json records of
+    the encoder."""
     from transformers.utils import logging as transformers_logging
 
     from lerobot_policy_jepawam.testing.tiny import write_tiny_qwen
 
-    start, out, bench = time.time(), cfg.output_dir, cfg.benchmark
     transformers_logging.disable_progress_bar()  # writing and loading the stand-in Qwen: a bar per file
-    backbones = out / "backbones"
     if cfg.on_metaworld:
         from lerobot.envs.metaworld import TASK_DESCRIPTIONS
 
@@ -299,31 +299,39 @@ def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
     else:
         corpus = [task.instruction for task in TASKS.values()]
     write_tiny_qwen(backbones / QWEN_DIR, corpus=corpus, hidden_size=128, init_std=0.3)
-    encoder = _write_encoder(backbones / VJEPA_FILE, cfg)
-    policy_flags = [*bench.policy_flags, *policy_flags]
+    return _write_encoder(backbones / VJEPA_FILE, cfg)
 
-    data = out / "data"
-    demos = demos_per_task(cfg)
+
+def record_demos(cfg: QuickstartConfig, data: Path) -> dict[str, float]:
+    """The benchmark's expert demonstrations as a LeRobotDataset at `data` -> {task: share of rollouts kept}."""
+    bench, demos = cfg.benchmark, demos_per_task(cfg)
     if cfg.on_metaworld:
         from lerobot_policy_jepawam.sim.metaworld import JepaWamMetaworldEnvConfig
 
         env_cfg = JepaWamMetaworldEnvConfig(task=cfg.tasks, image_size=bench.image_size)
-        expert = record_metaworld(env_cfg, demos, bench.repo_id, data, seed=cfg.seed)
-    else:
-        expert = record(demos, bench.repo_id, data, image_size=bench.image_size, video=False, seed=cfg.seed)
+        return record_metaworld(env_cfg, demos, bench.repo_id, data, seed=cfg.seed)
+    return record(demos, bench.repo_id, data, image_size=bench.image_size, video=False, seed=cfg.seed)
+
+
+def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
+    start, out, bench = time.time(), cfg.output_dir, cfg.benchmark
+    backbones, data = out / "backbones", out / "data"
+    encoder = write_backbones(backbones, cfg)
+    policy_flags = [*bench.policy_flags, *policy_flags]
+    expert = record_demos(cfg, data)
 
     # The frozen encoder runs once per frame here instead of twice per sample on every training step.
     features = out / "features"
     dataset_flags = [f"--dataset.repo_id={bench.repo_id}", f"--dataset.root={data}",
                      f"--dataset.video_backend={video_backend()}"]
-    _run([str(BIN / "jepawam-cache"), *_policy_flags(backbones, policy_flags), *dataset_flags,
-          f"--cache_dir={features}", "--batch_size=64", "--num_workers=1"], out / "cache.log")
+    run_cli([str(BIN / "jepawam-cache"), *jepa_wam_flags(backbones, policy_flags), *dataset_flags,
+             f"--cache_dir={features}", "--batch_size=64", "--num_workers=1"], out / "cache.log")
 
     train_dir, log_freq = out / "train", max(1, min(25, cfg.steps))
-    log = _run([str(BIN / "lerobot-train"), *_policy_flags(backbones, policy_flags), *dataset_flags,
-                f"--policy.feature_cache={features}", f"--steps={cfg.steps}", f"--batch_size={cfg.batch_size}",
-                f"--save_freq={cfg.steps}", f"--log_freq={log_freq}", "--num_workers=1",
-                f"--seed={cfg.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
+    log = run_cli([str(BIN / "lerobot-train"), *jepa_wam_flags(backbones, policy_flags), *dataset_flags,
+                   f"--policy.feature_cache={features}", f"--steps={cfg.steps}", f"--batch_size={cfg.batch_size}",
+                   f"--save_freq={cfg.steps}", f"--log_freq={log_freq}", "--num_workers=1",
+                   f"--seed={cfg.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
     _plot_losses(log, log_freq, out / "training_loss.png", bench.name)
     trained = train_dir / "checkpoints" / "last" / "pretrained_model"
     untrained = _write_untrained(out / "untrained" / "pretrained_model", trained, bench.repo_id, data, cfg.seed)
@@ -334,8 +342,9 @@ def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
         if videos:
             shutil.copy(videos[0], out / f"rollout_{task}.mp4")
     expert_key = "expert_success" if cfg.on_metaworld else "expert_success_with_dart_noise"
-    summary = {"plan": asdict(cfg) | {"policy_flags": policy_flags}, "encoder": encoder, "demos_per_task": demos,
-               expert_key: expert, "eval_env_flags": eval_env_flags(cfg), "eval_seed": EVAL_SEED,
+    summary = {"plan": asdict(cfg) | {"policy_flags": policy_flags}, "encoder": encoder,
+               "demos_per_task": demos_per_task(cfg), expert_key: expert,
+               "eval_env_flags": eval_env_flags(bench, cfg.tasks), "eval_seed": EVAL_SEED,
                "success_pc": results, "wall_minutes": round((time.time() - start) / 60, 1)}
     (out / "results.json").write_text(json.dumps(summary, indent=2, default=str))
     width = max(12, *(len(task) + 2 for task in split_tasks(cfg.tasks)))

@@ -1,0 +1,227 @@
+"""jepa_wam beside LeRobot's `act` and `diffusion` on MetaWorld's MT10 (docs/metaworld.md's MT10 table).
+
+    MUJOCO_GL=egl python benchmarks/metaworld_mt10.py --output_dir=outputs/mt10 [--rows=jepa_wam,act] [--budget_min=45]
+
+Every row trains on the same demonstrations (MetaWorld's experts through LeRobot's env, the first 50 successful
+rollouts of each task at seed 1, as the hub dataset holds 50) for the same training wall time on this machine, and
+is evaluated by lerobot-eval on each task: 50 episodes at eval seed 1000, 500-step episodes that end on success,
+rendered as the quickstart renders (`--env.type=jepawam_metaworld`, 128 px, no shadows). A row's steps are its
+budget over its own time per step, measured on a 40-step run first, so each row's learning-rate schedule runs to
+its end. The rows:
+
+- `jepa_wam`: the quickstart's MetaWorld policy (tiny preset, random stand-in V-JEPA, chunk 16 re-planned every 8
+  steps, δ = 32) at batch 32;
+- `jepa_wam_lambda0`: the same with `--policy.transition_loss_weight=0`, the paper's "V-JEPA only";
+- `act`, `diffusion`: LeRobot's defaults (batch 8) but what the machine forces: no downloaded backbone weights (a
+  ResNet-18 from scratch, with the group norm the original Diffusion Policy pairs with one), and diffusion samples
+  with DDIM in 10 steps, Diffusion Policy's own real-robot setting, instead of DDPM's 100: at 100 a 500-step
+  episode takes 13 min here, so a row's 500 episodes would take days. They train on the demonstrations less
+  `observation.environment_state`, which LeRobot's env never hands a policy.
+
+It resumes: each stage leaves its output under --output_dir and is skipped when that is there, each task's
+evaluation included (ROW/eval/TASK/eval_info.json), so the same command goes on where it stopped. table.md holds
+every task evaluated so far.
+"""
+
+import argparse
+import json
+import math
+import re
+import shutil
+import time
+from datetime import datetime
+from pathlib import Path
+
+from lerobot_policy_jepawam.cli.quickstart import (
+    BENCHMARKS,
+    BIN,
+    EVAL_SEED,
+    QuickstartConfig,
+    QuickstartEnv,
+    eval_env_flags,
+    jepa_wam_flags,
+    record_demos,
+    run_cli,
+    write_backbones,
+)
+from lerobot_policy_jepawam.sim.demos import video_backend
+
+BENCH = BENCHMARKS["metaworld"]
+# Rollouts per MT10 task (MetaWorld's order) holding the experts' first 50 successes at seed 1: door-open's expert
+# fails 2 of its first 52 seeds and peg-insert-side's 9 of 59; the others solve every one.
+ROLLOUTS = "50,50,50,52,50,50,50,59,50,50"
+EPISODES = 50
+CALIBRATION_STEPS, CALIBRATION_LOG_FREQ = 40, 5
+PEER_FLAGS = ("--policy.device=cpu", "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null")
+ROWS = ("jepa_wam", "act", "jepa_wam_lambda0", "diffusion")
+
+
+def row_train_flags(row: str, root: Path) -> list[str]:
+    """lerobot-train's flags for a row but --steps and the run's own: policy, dataset and batch."""
+    if row.startswith("jepa_wam"):
+        more = [*BENCH.policy_flags, f"--policy.feature_cache={root / 'features'}"]
+        if row == "jepa_wam_lambda0":
+            more.append("--policy.transition_loss_weight=0")
+        return [*jepa_wam_flags(root / "backbones", more), *dataset_flags(BENCH.repo_id, root / "data"),
+                "--batch_size=32", "--num_workers=1"]
+    peer = {"act": [], "diffusion": ["--policy.use_group_norm=true", "--policy.noise_scheduler_type=DDIM",
+                                     "--policy.num_inference_steps=10"]}[row]
+    return [f"--policy.type={row}", *PEER_FLAGS, *peer, *dataset_flags("local/metaworld_peers", root / "peers_data")]
+
+
+def dataset_flags(repo_id: str, data: Path) -> list[str]:
+    return [f"--dataset.repo_id={repo_id}", f"--dataset.root={data}", f"--dataset.video_backend={video_backend()}"]
+
+
+def seconds_per_step(log: str, log_freq: int) -> float:
+    """The mean time of a step between a lerobot-train log's second record and its last (the first one holds the
+    start-up)."""
+    stamps = [datetime.strptime(m[1], "%Y-%m-%d %H:%M:%S")
+              for m in re.finditer(r"INFO (\d{4}-\d\d-\d\d [\d:]+) \S+ step:\S+ .*? loss:", log)]
+    if len(stamps) < 3:
+        raise ValueError("fewer than three training records in the calibration log")
+    return (stamps[-1] - stamps[1]).total_seconds() / ((len(stamps) - 2) * log_freq)
+
+
+def done(path: Path, make) -> dict:
+    """`path`'s record, written by `make()` the first time."""
+    if not path.is_file():
+        path.write_text(json.dumps(make(), indent=2))
+    return json.loads(path.read_text())
+
+
+def timed(cmd: list[str], log: Path) -> dict:
+    start = time.time()
+    run_cli(cmd, log)
+    return {"minutes": round((time.time() - start) / 60, 1)}
+
+
+def peers_dataset(root: Path) -> dict:
+    """The demonstrations less the raw observation, with LeRobot's own dataset tool (`lerobot-edit-dataset`)."""
+    from lerobot.datasets.dataset_tools import remove_feature
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    demos = LeRobotDataset(BENCH.repo_id, root=root / "data", video_backend=video_backend())
+    peers = remove_feature(demos, "observation.environment_state", output_dir=root / "peers_data",
+                           repo_id="local/metaworld_peers")
+    return {"features": list(peers.meta.features)}
+
+
+def prepare(cfg: QuickstartConfig, root: Path) -> None:
+    """The stand-in backbones, the demonstrations, the peers' copy of them and jepa_wam's feature cache."""
+    done(root / "backbones.json", lambda: write_backbones(root / "backbones", cfg))
+    done(root / "demos.json", lambda: {"expert_success": record_demos(cfg, root / "data")})
+    done(root / "peers_data.json", lambda: peers_dataset(root))
+    done(root / "features.json", lambda: timed([
+        str(BIN / "jepawam-cache"), *jepa_wam_flags(root / "backbones", list(BENCH.policy_flags)),
+        *dataset_flags(BENCH.repo_id, root / "data"), f"--cache_dir={root / 'features'}", "--batch_size=64",
+        "--num_workers=1"], root / "features.log"))
+
+
+def train(row: str, root: Path, budget_s: float) -> dict:
+    """Calibrate, then train the row for the budget; -> its steps, time per step and wall minutes."""
+    out, flags = root / row, row_train_flags(row, root)
+    out.mkdir(exist_ok=True)
+    train_cmd = [str(BIN / "lerobot-train"), *flags, "--seed=1", "--wandb.enable=false"]
+    shutil.rmtree(out / "calibration", ignore_errors=True)
+    log = run_cli([*train_cmd, f"--steps={CALIBRATION_STEPS}", f"--log_freq={CALIBRATION_LOG_FREQ}",
+                   f"--save_freq={CALIBRATION_STEPS}", f"--output_dir={out / 'calibration'}"], out / "calibration.log")
+    step_s = seconds_per_step(log, CALIBRATION_LOG_FREQ)
+    steps = max(CALIBRATION_STEPS, int(budget_s / step_s) // 10 * 10)
+    shutil.rmtree(out / "train", ignore_errors=True)
+    start = time.time()
+    run_cli([*train_cmd, f"--steps={steps}", "--log_freq=25", f"--save_freq={steps}", f"--output_dir={out / 'train'}"],
+            out / "train.log")
+    return {"steps": steps, "calibrated_s_per_step": round(step_s, 3),
+            "train_minutes": round((time.time() - start) / 60, 1), "flags": flags}
+
+
+def evaluate(row: str, task: str, root: Path) -> dict:
+    """lerobot-eval of the row's checkpoint on one task -> its eval_info.json."""
+    out = root / row / "eval" / task
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not (out / "eval_info.json").is_file():
+        shutil.rmtree(out, ignore_errors=True)
+        deploy = ["--policy.deploy_only=true"] if row.startswith("jepa_wam") else []
+        run_cli([str(BIN / "lerobot-eval"), f"--policy.path={root / row / 'train/checkpoints/last/pretrained_model'}",
+                 "--policy.device=cpu", *deploy, *eval_env_flags(BENCH, task), f"--eval.n_episodes={EPISODES}",
+                 "--eval.batch_size=10", f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name={row}_{task}"],
+                root / row / "eval" / f"{task}.log")
+    return json.loads((out / "eval_info.json").read_text())
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    centre, spread = successes + z * z / 2, z * math.sqrt(successes * (n - successes) / n + z * z / 4)
+    return (centre - spread) / (n + z * z), (centre + spread) / (n + z * z)
+
+
+def cell(successes: int, n: int) -> str:
+    low, high = wilson(successes, n)
+    return f"{successes} / {n}, {100 * successes / n:.0f} % [{100 * low:.0f}–{100 * high:.0f}]"
+
+
+def table(root: Path, rows: list[str], tasks: list[str]) -> str:
+    """Markdown: per task, per LeRobot difficulty group and over MT10, each row's successes with Wilson 95 %
+    intervals, then each row's training."""
+    from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
+
+    group = {task: name for name, members in DIFFICULTY_TO_TASKS.items() for task in members}
+    wins = {}
+    for row in rows:
+        for task in tasks:
+            info = root / row / "eval" / task / "eval_info.json"
+            if info.is_file():
+                per_episode = json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]
+                wins[row, task] = (sum(per_episode), len(per_episode))
+    lines = ["| task (LeRobot's group) | " + " | ".join(rows) + " |", "|---" * (len(rows) + 1) + "|"]
+    pools = {f"{task} ({group.get(task, '?')})": [task] for task in tasks}
+    pools |= {f"**{name}**": [t for t in tasks if group.get(t) == name] for name in DIFFICULTY_TO_TASKS}
+    pools["**all tasks**"] = tasks
+    for label, members in pools.items():
+        if not members:
+            continue
+        cells = []
+        for row in rows:
+            got = [wins[row, t] for t in members if (row, t) in wins]
+            done_all = len(got) == len(members)
+            cells.append(cell(sum(s for s, _ in got), sum(n for _, n in got)) if done_all else "not yet")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "| row | steps | batch | training wall time | s / step (calibration) |", "|---|---|---|---|---|"]
+    for row in rows:
+        record = root / row / "train.json"
+        if record.is_file():
+            r = json.loads(record.read_text())
+            batch = next((f.split("=")[1] for f in r["flags"] if f.startswith("--batch_size=")), "8")
+            lines.append(f"| {row} | {r['steps']} | {batch} | {r['train_minutes']} min "
+                         f"| {r['calibrated_s_per_step']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--output_dir", type=Path, default=Path("outputs/mt10"))
+    parser.add_argument("--rows", default=",".join(ROWS), help=f"a comma list of {ROWS}, trained in that order")
+    parser.add_argument("--budget_min", type=float, default=45.0, help="each row's training wall time")
+    args = parser.parse_args()
+    rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+    if bad := sorted(set(rows) - set(ROWS)):
+        parser.error(f"--rows: unknown {bad}; choose from {ROWS}")
+    print(run(args.output_dir, rows, args.budget_min * 60))
+
+
+def run(root: Path, rows: list[str], budget_s: float, tasks: str = "mt10", rollouts: str = ROLLOUTS) -> str:
+    """Every stage not yet done -> the table."""
+    root.mkdir(parents=True, exist_ok=True)
+    cfg = QuickstartConfig(output_dir=root, env=QuickstartEnv(type="metaworld"), tasks=tasks, num_episodes=rollouts,
+                           encoder="random")
+    prepare(cfg, root)
+    for row in rows:
+        done(root / row / "train.json", lambda row=row: train(row, root, budget_s))
+        for task in cfg.tasks.split(","):
+            evaluate(row, task, root)
+            (root / "table.md").write_text(table(root, rows, cfg.tasks.split(",")))
+    return (root / "table.md").read_text()
+
+
+if __name__ == "__main__":
+    main()
