@@ -6,7 +6,7 @@ Every row trains on the same demonstrations (MetaWorld's experts through LeRobot
 rollouts of each task at seed 1, as the hub dataset holds 50) for the same training wall time on this machine, and
 is evaluated by lerobot-eval on each task: 50 episodes at eval seed 1000, 500-step episodes that end on success,
 rendered as the quickstart renders (`--env.type=jepawam_metaworld`, 128 px, no shadows). A row's steps are its
-budget over its own time per step, measured on a 40-step run first, so each row's learning-rate schedule runs to
+budget over its own time per step, measured on a 100-step run first, so each row's learning-rate schedule runs to
 its end. The rows:
 
 - `jepa_wam`: the quickstart's MetaWorld policy (tiny preset, random stand-in V-JEPA, chunk 16 re-planned every 8
@@ -51,7 +51,9 @@ BENCH = BENCHMARKS["metaworld"]
 # fails 2 of its first 52 seeds and peg-insert-side's 9 of 59; the others solve every one.
 ROLLOUTS = "50,50,50,52,50,50,50,59,50,50"
 EPISODES = 50
-CALIBRATION_STEPS, CALIBRATION_LOG_FREQ = 40, 5
+# A row's step time is measured on steps 40-100 of a first run: before them, data and caches are still coming in
+# from disk (jepa_wam's first 40 steps take a third longer than its later ones).
+CALIBRATION_STEPS, CALIBRATION_LOG_FREQ, CALIBRATION_SKIP = 100, 10, 4
 PEER_FLAGS = ("--policy.device=cpu", "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null")
 ROWS = ("jepa_wam", "act", "jepa_wam_lambda0", "diffusion")
 
@@ -73,14 +75,13 @@ def dataset_flags(repo_id: str, data: Path) -> list[str]:
     return [f"--dataset.repo_id={repo_id}", f"--dataset.root={data}", f"--dataset.video_backend={video_backend()}"]
 
 
-def seconds_per_step(log: str, log_freq: int) -> float:
-    """The mean time of a step between a lerobot-train log's second record and its last (the first one holds the
-    start-up)."""
+def seconds_per_step(log: str, log_freq: int, skip: int) -> float:
+    """The mean time of a step from a lerobot-train log's record `skip` to its last."""
     stamps = [datetime.strptime(m[1], "%Y-%m-%d %H:%M:%S")
               for m in re.finditer(r"INFO (\d{4}-\d\d-\d\d [\d:]+) \S+ step:\S+ .*? loss:", log)]
-    if len(stamps) < 3:
-        raise ValueError("fewer than three training records in the calibration log")
-    return (stamps[-1] - stamps[1]).total_seconds() / ((len(stamps) - 2) * log_freq)
+    if len(stamps) < skip + 2:
+        raise ValueError(f"fewer than {skip + 2} training records in the calibration log")
+    return (stamps[-1] - stamps[skip - 1]).total_seconds() / ((len(stamps) - skip) * log_freq)
 
 
 def done(path: Path, make) -> dict:
@@ -126,7 +127,7 @@ def train(row: str, root: Path, budget_s: float) -> dict:
     shutil.rmtree(out / "calibration", ignore_errors=True)
     log = run_cli([*train_cmd, f"--steps={CALIBRATION_STEPS}", f"--log_freq={CALIBRATION_LOG_FREQ}",
                    f"--save_freq={CALIBRATION_STEPS}", f"--output_dir={out / 'calibration'}"], out / "calibration.log")
-    step_s = seconds_per_step(log, CALIBRATION_LOG_FREQ)
+    step_s = seconds_per_step(log, CALIBRATION_LOG_FREQ, CALIBRATION_SKIP)
     steps = max(CALIBRATION_STEPS, int(budget_s / step_s) // 10 * 10)
     shutil.rmtree(out / "train", ignore_errors=True)
     start = time.time()

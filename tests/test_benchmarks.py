@@ -151,12 +151,12 @@ def test_mt10_benchmark_resumes_and_tabulates_what_is_evaluated(tmp_path, monkey
     monkeypatch.syspath_prepend(SCRIPT.parent)
     import metaworld_mt10 as mt10
 
-    stamps = ["12:00:00", "12:00:09", "12:00:11", "12:00:13"]  # the first record holds the start-up
+    stamps = ["12:00:00", "12:00:09", "12:00:11", "12:00:13"]  # steps 5-10 slow, as data first comes from disk
     log = "\n".join(f"INFO 2026-12-21 {t} ot_train.py:641 step:{5 * (n + 1)} smpl:8 loss:1.0 grdn:1.0"
                     for n, t in enumerate(stamps))
-    assert mt10.seconds_per_step(log, 5) == pytest.approx(0.4)
-    with pytest.raises(ValueError, match="fewer than three"):
-        mt10.seconds_per_step(log.splitlines()[0], 5)
+    assert mt10.seconds_per_step(log, 5, skip=2) == pytest.approx(0.4)  # steps 10-20
+    with pytest.raises(ValueError, match="fewer than 4 training records"):
+        mt10.seconds_per_step(log.splitlines()[0], 5, skip=2)
 
     calls = []
     assert mt10.done(tmp_path / "stage.json", lambda: calls.append(1) or {"k": 1}) == {"k": 1}
