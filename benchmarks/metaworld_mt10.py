@@ -16,7 +16,8 @@ its end. The rows:
   ResNet-18 from scratch, with the group norm the original Diffusion Policy pairs with one), and diffusion samples
   with DDIM in 10 steps, Diffusion Policy's own real-robot setting, instead of DDPM's 100: at 100 a 500-step
   episode takes 13 min here, so a row's 500 episodes would take days. They train on the demonstrations less
-  `observation.environment_state`, which LeRobot's env never hands a policy.
+  `observation.environment_state`, which LeRobot's env never hands a policy. Diffusion's learning-rate warm-up
+  shrinks with its run.
 
 It resumes: each stage leaves its output under --output_dir and is skipped when that is there, each task's
 evaluation included (ROW/eval/TASK/eval_info.json), so the same command goes on where it stopped. table.md holds
@@ -123,16 +124,20 @@ def train(row: str, root: Path, budget_s: float) -> dict:
     """Calibrate, then train the row for the budget; -> its steps, time per step and wall minutes."""
     out, flags = root / row, row_train_flags(row, root)
     out.mkdir(exist_ok=True)
-    train_cmd = [str(BIN / "lerobot-train"), *flags, "--seed=1", "--wandb.enable=false"]
+    lerobot_train = [str(BIN / "lerobot-train"), "--seed=1", "--wandb.enable=false"]
     shutil.rmtree(out / "calibration", ignore_errors=True)
-    log = run_cli([*train_cmd, f"--steps={CALIBRATION_STEPS}", f"--log_freq={CALIBRATION_LOG_FREQ}",
+    log = run_cli([*lerobot_train, *flags, f"--steps={CALIBRATION_STEPS}", f"--log_freq={CALIBRATION_LOG_FREQ}",
                    f"--save_freq={CALIBRATION_STEPS}", f"--output_dir={out / 'calibration'}"], out / "calibration.log")
     step_s = seconds_per_step(log, CALIBRATION_LOG_FREQ, CALIBRATION_SKIP)
     steps = max(CALIBRATION_STEPS, int(budget_s / step_s) // 10 * 10)
+    if row == "diffusion":
+        # Its 500 warm-up steps are sized for LeRobot's default 100,000-step run and would outlast this one; they
+        # shrink with the run, as LeRobot's cosine-decay schedule scales its own for a shorter run.
+        flags.append(f"--policy.scheduler_warmup_steps={max(1, round(500 * steps / 100_000))}")
     shutil.rmtree(out / "train", ignore_errors=True)
     start = time.time()
-    run_cli([*train_cmd, f"--steps={steps}", "--log_freq=25", f"--save_freq={steps}", f"--output_dir={out / 'train'}"],
-            out / "train.log")
+    run_cli([*lerobot_train, *flags, f"--steps={steps}", "--log_freq=25", f"--save_freq={steps}",
+             f"--output_dir={out / 'train'}"], out / "train.log")
     return {"steps": steps, "calibrated_s_per_step": round(step_s, 3),
             "train_minutes": round((time.time() - start) / 60, 1), "flags": flags}
 
