@@ -39,12 +39,14 @@ from lerobot_policy_jepawam.cli.quickstart import (
     EVAL_SEED,
     QuickstartConfig,
     QuickstartEnv,
+    dataset_flags,
     eval_env_flags,
     jepa_wam_flags,
     record_demos,
     run_cli,
     write_backbones,
 )
+from lerobot_policy_jepawam.sim.config import split_tasks
 from lerobot_policy_jepawam.sim.demos import video_backend
 
 BENCH = BENCHMARKS["metaworld"]
@@ -70,10 +72,6 @@ def row_train_flags(row: str, root: Path) -> list[str]:
     peer = {"act": [], "diffusion": ["--policy.use_group_norm=true", "--policy.noise_scheduler_type=DDIM",
                                      "--policy.num_inference_steps=10"]}[row]
     return [f"--policy.type={row}", *PEER_FLAGS, *peer, *dataset_flags("local/metaworld_peers", root / "peers_data")]
-
-
-def dataset_flags(repo_id: str, data: Path) -> list[str]:
-    return [f"--dataset.repo_id={repo_id}", f"--dataset.root={data}", f"--dataset.video_backend={video_backend()}"]
 
 
 def seconds_per_step(log: str, log_freq: int, skip: int) -> float:
@@ -131,9 +129,13 @@ def train(row: str, root: Path, budget_s: float) -> dict:
     step_s = seconds_per_step(log, CALIBRATION_LOG_FREQ, CALIBRATION_SKIP)
     steps = max(CALIBRATION_STEPS, int(budget_s / step_s) // 10 * 10)
     if row == "diffusion":
-        # Its 500 warm-up steps are sized for LeRobot's default 100,000-step run and would outlast this one; they
-        # shrink with the run, as LeRobot's cosine-decay schedule scales its own for a shorter run.
-        flags.append(f"--policy.scheduler_warmup_steps={max(1, round(500 * steps / 100_000))}")
+        from lerobot.configs.train import TrainPipelineConfig
+        from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+        # Its warm-up (500 steps) is sized for LeRobot's default run (100,000 steps) and would outlast this one; it
+        # shrinks with the run, as LeRobot's cosine-decay schedule scales its own for a shorter run.
+        warmup = round(DiffusionConfig.scheduler_warmup_steps * steps / TrainPipelineConfig.steps)
+        flags.append(f"--policy.scheduler_warmup_steps={max(1, warmup)}")
     shutil.rmtree(out / "train", ignore_errors=True)
     start = time.time()
     run_cli([*lerobot_train, *flags, f"--steps={steps}", "--log_freq=25", f"--save_freq={steps}",
@@ -223,9 +225,9 @@ def run(root: Path, rows: list[str], budget_s: float, tasks: str = "mt10", rollo
     prepare(cfg, root)
     for row in rows:
         done(root / row / "train.json", lambda row=row: train(row, root, budget_s))
-        for task in cfg.tasks.split(","):
+        for task in split_tasks(cfg.tasks):
             evaluate(row, task, root)
-            (root / "table.md").write_text(table(root, rows, cfg.tasks.split(",")))
+            (root / "table.md").write_text(table(root, rows, split_tasks(cfg.tasks)))
     return (root / "table.md").read_text()
 
 

@@ -174,6 +174,11 @@ def jepa_wam_flags(backbones: Path, more: list[str]) -> list[str]:
             "--policy.push_to_hub=false", *more]
 
 
+def dataset_flags(repo_id: str, data: Path) -> list[str]:
+    """The CLIs' flags reading the local dataset at `data`, with the decoder LeRobot would settle on."""
+    return [f"--dataset.repo_id={repo_id}", f"--dataset.root={data}", f"--dataset.video_backend={video_backend()}"]
+
+
 def eval_env_flags(bench: Benchmark, tasks: str) -> list[str]:
     """lerobot-eval's env flags for `tasks` on `bench`, as results.json records them."""
     return [f"--env.type={bench.env_type}", f"--env.image_size={bench.image_size}", *bench.eval_env_flags,
@@ -322,13 +327,12 @@ def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
 
     # The frozen encoder runs once per frame here instead of twice per sample on every training step.
     features = out / "features"
-    dataset_flags = [f"--dataset.repo_id={bench.repo_id}", f"--dataset.root={data}",
-                     f"--dataset.video_backend={video_backend()}"]
-    run_cli([str(BIN / "jepawam-cache"), *jepa_wam_flags(backbones, policy_flags), *dataset_flags,
+    dataset = dataset_flags(bench.repo_id, data)
+    run_cli([str(BIN / "jepawam-cache"), *jepa_wam_flags(backbones, policy_flags), *dataset,
              f"--cache_dir={features}", "--batch_size=64", "--num_workers=1"], out / "cache.log")
 
     train_dir, log_freq = out / "train", max(1, min(25, cfg.steps))
-    log = run_cli([str(BIN / "lerobot-train"), *jepa_wam_flags(backbones, policy_flags), *dataset_flags,
+    log = run_cli([str(BIN / "lerobot-train"), *jepa_wam_flags(backbones, policy_flags), *dataset,
                    f"--policy.feature_cache={features}", f"--steps={cfg.steps}", f"--batch_size={cfg.batch_size}",
                    f"--save_freq={cfg.steps}", f"--log_freq={log_freq}", "--num_workers=1",
                    f"--seed={cfg.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
