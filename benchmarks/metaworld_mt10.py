@@ -6,8 +6,9 @@ Every row trains on the same demonstrations (MetaWorld's experts through LeRobot
 rollouts of each task at seed 1, as the hub dataset holds 50) for the same training wall time on this machine, and
 is evaluated by lerobot-eval on each task: 50 episodes at eval seed 1000, 500-step episodes that end on success,
 rendered as the quickstart renders (`--env.type=jepawam_metaworld`, 128 px, no shadows). A row's steps are its
-budget over its own time per step, measured on a 100-step run first, so each row's learning-rate schedule runs to
-its end. The rows:
+budget over its own time per step, measured on a 100-step run first. Each row keeps its policy's learning-rate
+schedule: ACT's is constant, diffusion's cosine decay spans its run, and the tiny preset's decays over 3,000 steps
+and then holds its floor (5e-5) for the rest. The rows:
 
 - `jepa_wam`: the quickstart's MetaWorld policy (tiny preset, random stand-in V-JEPA, chunk 16 re-planned every 8
   steps, δ = 32) at batch 32;
