@@ -26,7 +26,6 @@ import io
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pyarrow.parquet as pq
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
@@ -124,7 +123,7 @@ def main() -> None:
     frames = read_frames(args.root, meta.features, [column, "episode_index", "index", "task_index"])
     rows = np.arange(len(frames["index"]))
     if args.task is not None:
-        tasks = pd.read_parquet(args.root / "meta" / "tasks.parquet")["task_index"]
+        tasks = meta.tasks["task_index"]
         if args.task not in tasks:
             raise SystemExit(f"--task={args.task!r} is not one of the dataset's tasks: {sorted(tasks.index)}")
         rows = np.flatnonzero(frames["task_index"][:, 0] == tasks[args.task])

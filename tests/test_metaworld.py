@@ -11,7 +11,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 import torch
 from helpers import BIN, _run, tiny_overrides
@@ -99,16 +98,16 @@ def test_demos_are_lerobots_frames_in_the_hub_schema(demos):
 def test_the_position_probe_reads_a_tasks_goal_off_the_raw_observation(demos, tmp_path):
     """benchmarks/position_probe.py on MetaWorld demos: one task's frames, its goal from MetaWorld's raw observation
     (the mean's error printed as a baseline) and a probe on the frames' pixels; an unknown task is named."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.envs.metaworld import TASK_DESCRIPTIONS
 
     root, _ = demos
     script = [sys.executable, str(Path(__file__).parents[1] / "benchmarks" / "position_probe.py"), f"--root={root}",
               "--target=metaworld_goal", "--held_out=2", "--steps=20"]
     log = _run([*script, f"--task={TASK_DESCRIPTIONS[TASKS[0]]}", "--pixels"], tmp_path)
-    info = json.loads((root / "meta" / "info.json").read_text())
-    frames = read_frames(root, info["features"], ["observation.environment_state", "episode_index", "task_index"])
-    tasks = pd.read_parquet(root / "meta" / "tasks.parquet")["task_index"]
-    reach = frames["task_index"][:, 0] == tasks[TASK_DESCRIPTIONS[TASKS[0]]]
+    meta = LeRobotDatasetMetadata(REPO_ID, root=root)
+    frames = read_frames(root, meta.features, ["observation.environment_state", "episode_index", "task_index"])
+    reach = frames["task_index"][:, 0] == meta.tasks["task_index"][TASK_DESCRIPTIONS[TASKS[0]]]
     goal, episode = frames["observation.environment_state"][reach, 36:39], frames["episode_index"][reach, 0]
     test = episode % 2 == 1
     mean_error = np.sqrt(((goal[test] - goal[~test].mean(0)) ** 2).sum(1).mean()) * 100
