@@ -60,6 +60,11 @@ EPISODES = 50
 CALIBRATION_STEPS, CALIBRATION_LOG_FREQ, CALIBRATION_SKIP = 100, 10, 4
 PEER_FLAGS = ("--policy.device=cpu", "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null")
 ROWS = ("jepa_wam", "act", "jepa_wam_lambda0", "diffusion")
+# lerobot-eval seeds episode i with seed + i whatever the batch, so the batch changes no episode (ACT's reach-v3 at
+# batch 1 repeats its first ten episodes at batch 10, rewards to 0.01). It changes the time: ten async envs on two
+# cores thrash, and a failing ACT episode takes 45 s at batch 10 against 13-23 s alone. jepa_wam's row ran at 10.
+EVAL_BATCH = {"jepa_wam": ("--eval.batch_size=10", "--eval.use_async_envs=true")} | {
+    row: ("--eval.batch_size=1", "--eval.use_async_envs=false") for row in ROWS[1:]}
 
 
 def row_train_flags(row: str, root: Path) -> list[str]:
@@ -152,9 +157,10 @@ def evaluate(row: str, task: str, root: Path) -> dict:
     if not (out / "eval_info.json").is_file():
         shutil.rmtree(out, ignore_errors=True)
         deploy = ["--policy.deploy_only=true"] if row.startswith("jepa_wam") else []
+        env = [f for f in eval_env_flags(BENCH, task) if not f.startswith("--eval.use_async_envs")]
         run_cli([str(BIN / "lerobot-eval"), f"--policy.path={root / row / 'train/checkpoints/last/pretrained_model'}",
-                 "--policy.device=cpu", *deploy, *eval_env_flags(BENCH, task), f"--eval.n_episodes={EPISODES}",
-                 "--eval.batch_size=10", f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name={row}_{task}"],
+                 "--policy.device=cpu", *deploy, *env, f"--eval.n_episodes={EPISODES}", *EVAL_BATCH[row],
+                 f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name={row}_{task}"],
                 root / row / "eval" / f"{task}.log")
     return json.loads((out / "eval_info.json").read_text())
 
