@@ -175,18 +175,40 @@ def cell(successes: int, n: int) -> str:
     return f"{successes} / {n}, {100 * successes / n:.0f} % [{100 * low:.0f}–{100 * high:.0f}]"
 
 
+def mcnemar(only_a: int, only_b: int) -> float:
+    """The exact two-sided McNemar p: of the episodes one row solves and the other fails, how surprising a split this
+    uneven is if either row were as likely to be the one."""
+    n = only_a + only_b
+    return min(1.0, 2 * sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2**n) if n else 1.0
+
+
+def paired(episodes: dict, rows: list[str], tasks: list[str]) -> list[str]:
+    """Markdown: each row against the first, episode by episode over the tasks both have evaluated. lerobot-eval
+    seeds episode i alike for every row, so the rows meet the same 50 scenes a task and a paired test applies."""
+    lines = ["", f"| against {rows[0]}, same episodes | tasks | solved by {rows[0]} only | by the row only "
+                 "| exact McNemar p |", "|---|---|---|---|---|"]
+    for row in rows[1:]:
+        common = [t for t in tasks if (rows[0], t) in episodes and (row, t) in episodes]
+        pairs = [(a, b) for t in common for a, b in zip(episodes[rows[0], t], episodes[row, t], strict=True)]
+        if common:
+            only_first, only_row = sum(a and not b for a, b in pairs), sum(b and not a for a, b in pairs)
+            lines.append(f"| {row} | {len(common)} | {only_first} | {only_row} | {mcnemar(only_first, only_row):.2g} |")
+    return lines
+
+
 def table(root: Path, rows: list[str], tasks: list[str]) -> str:
     """Markdown: per task, per LeRobot difficulty group and over MT10, each row's successes with Wilson 95 %
-    intervals, then each row's training."""
+    intervals, each row against the first on the same episodes, then each row's training."""
     from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
 
     group = {task: name for name, members in DIFFICULTY_TO_TASKS.items() for task in members}
-    wins = {}
+    episodes, wins = {}, {}
     for row in rows:
         for task in tasks:
             info = root / row / "eval" / task / "eval_info.json"
             if info.is_file():
-                per_episode = json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]
+                per_episode = [bool(s) for s in json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]]
+                episodes[row, task] = per_episode
                 wins[row, task] = (sum(per_episode), len(per_episode))
     lines = ["| task (LeRobot's group) | " + " | ".join(rows) + " |", "|---" * (len(rows) + 1) + "|"]
     pools = {f"{task} ({group.get(task, '?')})": [task] for task in tasks}
@@ -201,6 +223,7 @@ def table(root: Path, rows: list[str], tasks: list[str]) -> str:
             done_all = len(got) == len(members)
             cells.append(cell(sum(s for s, _ in got), sum(n for _, n in got)) if done_all else "not yet")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += paired(episodes, rows, tasks)
     lines += ["", "| row | steps | batch | training wall time | s / step (calibration) |", "|---|---|---|---|---|"]
     for row in rows:
         record = root / row / "train.json"

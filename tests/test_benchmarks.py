@@ -147,7 +147,8 @@ def test_training_losses_figure_places_each_record_at_its_step(tmp_path, monkeyp
 
 def test_mt10_benchmark_resumes_and_tabulates_what_is_evaluated(tmp_path, monkeypatch):
     """The MT10 driver's pieces that decide its table: a row's time per step from its calibration log, each task's
-    evaluation kept and not rerun, and per task, group and overall successes with Wilson intervals."""
+    evaluation kept and not rerun, per task, group and overall successes with Wilson intervals, and each row paired
+    against the first on the same episodes."""
     monkeypatch.syspath_prepend(SCRIPT.parent)
     import metaworld_mt10 as mt10
 
@@ -183,3 +184,5 @@ def test_mt10_benchmark_resumes_and_tabulates_what_is_evaluated(tmp_path, monkey
     assert rows["**hard**"] == ["0 / 50, 0 % [0–7]", "not yet |"]
     assert rows["**all tasks**"] == ["25 / 100, 25 % [18–34]", "not yet |"]
     assert rows["act"] == ["1200", "8", "44.0 min", "2.1 |"]
+    # Paired on reach's 50 shared episodes: jepa_wam solves the 25 act fails and act none that jepa_wam fails.
+    assert rows["jepa_wam"] == ["1", "0", "25", "6e-08 |"]
