@@ -186,3 +186,19 @@ def test_mt10_benchmark_resumes_and_tabulates_what_is_evaluated(tmp_path, monkey
     assert rows["act"] == ["1200", "8", "44.0 min", "2.1 |"]
     # Paired on reach's 50 shared episodes: jepa_wam solves the 25 act fails and act none that jepa_wam fails.
     assert rows["jepa_wam"] == ["1", "0", "25", "6e-08 |"]
+
+
+def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypatch):
+    """The stock-against-fast render check: the first N episodes of each, paired, and a fast evaluation with fewer
+    episodes than asked for refused by name rather than compared on fewer."""
+    monkeypatch.syspath_prepend(SCRIPT.parent)
+    import metaworld_render as render
+
+    fast, stock = [True, True, False, False], [True, False, True, False]
+    assert render.pair_line("reach-v3", fast, stock) == \
+        "| reach-v3 | 2 / 4, 50 % [15–85] | 2 / 4, 50 % [15–85] | 1 / 1 | 1 |"
+    info = tmp_path / "eval_info.json"
+    info.write_text(json.dumps({"per_task": [{"metrics": {"successes": fast}}]}))
+    assert render.successes(info, 3) == [True, True, False]
+    with pytest.raises(SystemExit, match="holds 4 episodes, fewer than --episodes=20"):
+        render.successes(info, 20)

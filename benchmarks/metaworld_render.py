@@ -1,0 +1,72 @@
+"""The MT10 jepa_wam row on LeRobot's stock MetaWorld render against the fast one it was evaluated on.
+
+    MUJOCO_GL=egl python benchmarks/metaworld_render.py --mt10_dir=outputs/mt10 [--tasks=...] [--episodes=20]
+
+The fast render (`--env.type=jepawam_metaworld`: 128 px, no shadows) is what the MT10 table and the quickstart use
+for speed; the stock one (`--env.type=metaworld`) is what a LeRobot user gets: 480 px with MetaWorld's 4096² shadow
+map, which the policy's encoder resizes to its own input. The row's checkpoint (trained on 128-px frames) is
+evaluated on the stock env over the first `--episodes` episodes of each task at the MT10 eval seed, and compared with
+the same episodes of its MT10 evaluation: lerobot-eval seeds episode i alike at any batch, so the two renders meet
+the same scenes and the episodes pair. The default tasks are those the row solves in part and at least half the time
+(where a render that hurt would show), and reach, whose goal marker is the smallest thing any MT10 task needs.
+Each task's `eval_info.json` is kept under --mt10_dir/jepa_wam/eval_stock, so the command resumes.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+from metaworld_mt10 import cell, mcnemar
+
+from lerobot_policy_jepawam.cli.quickstart import BIN, EVAL_SEED, run_cli
+
+
+def successes(info: Path, episodes: int) -> list[bool]:
+    found = [bool(s) for s in json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]]
+    if len(found) < episodes:
+        raise SystemExit(f"{info} holds {len(found)} episodes, fewer than --episodes={episodes}")
+    return found[:episodes]
+
+
+def stock(checkpoint: Path, task: str, episodes: int, out: Path) -> Path:
+    """lerobot-eval on LeRobot's own `--env.type=metaworld`, unchanged -> its eval_info.json."""
+    if not (out / "eval_info.json").is_file():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
+                 "--policy.deploy_only=true", "--env.type=metaworld", f"--env.task={task}",
+                 f"--eval.n_episodes={episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
+                 f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name=stock_{task}"], out.with_suffix(".log"))
+    return out / "eval_info.json"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--mt10_dir", type=Path, default=Path("outputs/mt10"))
+    parser.add_argument("--tasks", default="reach-v3,drawer-open-v3,button-press-topdown-v3,window-open-v3")
+    parser.add_argument("--episodes", type=int, default=20)
+    args = parser.parse_args()
+    row = args.mt10_dir / "jepa_wam"
+    lines = ["| task | fast render (128 px, no shadows) | stock render (480 px, shadows) | episodes that differ "
+             "(fast only / stock only) | exact McNemar p |", "|---|---|---|---|---|"]
+    totals = {"fast": [], "stock": []}
+    for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
+        fast = successes(row / "eval" / task / "eval_info.json", args.episodes)
+        slow = successes(stock(row / "train/checkpoints/last/pretrained_model", task, args.episodes,
+                               row / "eval_stock" / task), args.episodes)
+        totals["fast"] += fast
+        totals["stock"] += slow
+        lines.append(pair_line(task, fast, slow))
+    lines.append(pair_line("**all**", totals["fast"], totals["stock"]))
+    (row / "render_table.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def pair_line(label: str, fast: list[bool], slow: list[bool]) -> str:
+    only_fast = sum(a and not b for a, b in zip(fast, slow, strict=True))
+    only_stock = sum(b and not a for a, b in zip(fast, slow, strict=True))
+    return (f"| {label} | {cell(sum(fast), len(fast))} | {cell(sum(slow), len(slow))} | {only_fast} / {only_stock} "
+            f"| {mcnemar(only_fast, only_stock):.2g} |")
+
+
+if __name__ == "__main__":
+    main()
