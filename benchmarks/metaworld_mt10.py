@@ -185,6 +185,8 @@ def mcnemar(only_a: int, only_b: int) -> float:
 def paired(episodes: dict, rows: list[str], tasks: list[str]) -> list[str]:
     """Markdown: each row against the first, episode by episode over the tasks both have evaluated. lerobot-eval
     seeds episode i alike for every row, so the rows meet the same 50 scenes a task and a paired test applies."""
+    if len(rows) < 2:
+        return []
     lines = ["", f"| against {rows[0]}, same episodes | tasks | solved by {rows[0]} only | by the row only "
                  "| exact McNemar p |", "|---|---|---|---|---|"]
     for row in rows[1:]:
