@@ -175,11 +175,19 @@ def cell(successes: int, n: int) -> str:
     return f"{successes} / {n}, {100 * successes / n:.0f} % [{100 * low:.0f}–{100 * high:.0f}]"
 
 
-def mcnemar(only_a: int, only_b: int) -> float:
-    """The exact two-sided McNemar p: of the episodes one row solves and the other fails, how surprising a split this
-    uneven is if either row were as likely to be the one."""
+def episode_successes(info: Path) -> list[bool]:
+    """An eval_info.json's successes, episode by episode."""
+    return [bool(s) for s in json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]]
+
+
+def mcnemar(a: list[bool], b: list[bool]) -> tuple[int, int, float]:
+    """The same episodes under two rows -> those only `a` solves, those only `b` solves, and the exact two-sided
+    McNemar p: how surprising a split this uneven is if either row were as likely to be the one that succeeds."""
+    only_a = sum(x and not y for x, y in zip(a, b, strict=True))
+    only_b = sum(y and not x for x, y in zip(a, b, strict=True))
     n = only_a + only_b
-    return min(1.0, 2 * sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2**n) if n else 1.0
+    p = min(1.0, 2 * sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2**n) if n else 1.0
+    return only_a, only_b, p
 
 
 def paired(episodes: dict, rows: list[str], tasks: list[str]) -> list[str]:
@@ -191,10 +199,10 @@ def paired(episodes: dict, rows: list[str], tasks: list[str]) -> list[str]:
                  "| exact McNemar p |", "|---|---|---|---|---|"]
     for row in rows[1:]:
         common = [t for t in tasks if (rows[0], t) in episodes and (row, t) in episodes]
-        pairs = [(a, b) for t in common for a, b in zip(episodes[rows[0], t], episodes[row, t], strict=True)]
         if common:
-            only_first, only_row = sum(a and not b for a, b in pairs), sum(b and not a for a, b in pairs)
-            lines.append(f"| {row} | {len(common)} | {only_first} | {only_row} | {mcnemar(only_first, only_row):.2g} |")
+            only_first, only_row, p = mcnemar([s for t in common for s in episodes[rows[0], t]],
+                                              [s for t in common for s in episodes[row, t]])
+            lines.append(f"| {row} | {len(common)} | {only_first} | {only_row} | {p:.2g} |")
     return lines
 
 
@@ -204,14 +212,8 @@ def table(root: Path, rows: list[str], tasks: list[str]) -> str:
     from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
 
     group = {task: name for name, members in DIFFICULTY_TO_TASKS.items() for task in members}
-    episodes, wins = {}, {}
-    for row in rows:
-        for task in tasks:
-            info = root / row / "eval" / task / "eval_info.json"
-            if info.is_file():
-                per_episode = [bool(s) for s in json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]]
-                episodes[row, task] = per_episode
-                wins[row, task] = (sum(per_episode), len(per_episode))
+    episodes = {(row, task): episode_successes(info) for row in rows for task in tasks
+                if (info := root / row / "eval" / task / "eval_info.json").is_file()}
     lines = ["| task (LeRobot's group) | " + " | ".join(rows) + " |", "|---" * (len(rows) + 1) + "|"]
     pools = {f"{task} ({group.get(task, '?')})": [task] for task in tasks}
     pools |= {f"**{name}**": [t for t in tasks if group.get(t) == name] for name in DIFFICULTY_TO_TASKS}
@@ -221,9 +223,9 @@ def table(root: Path, rows: list[str], tasks: list[str]) -> str:
             continue
         cells = []
         for row in rows:
-            got = [wins[row, t] for t in members if (row, t) in wins]
+            got = [episodes[row, t] for t in members if (row, t) in episodes]
             done_all = len(got) == len(members)
-            cells.append(cell(sum(s for s, _ in got), sum(n for _, n in got)) if done_all else "not yet")
+            cells.append(cell(sum(map(sum, got)), sum(map(len, got))) if done_all else "not yet")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += paired(episodes, rows, tasks)
     lines += ["", "| row | steps | batch | training wall time | s / step (calibration) |", "|---|---|---|---|---|"]

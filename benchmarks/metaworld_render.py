@@ -13,16 +13,15 @@ Each task's `eval_info.json` is kept under --mt10_dir/jepa_wam/eval_stock, so th
 """
 
 import argparse
-import json
 from pathlib import Path
 
-from metaworld_mt10 import cell, mcnemar
+from metaworld_mt10 import cell, episode_successes, mcnemar
 
 from lerobot_policy_jepawam.cli.quickstart import BIN, EVAL_SEED, run_cli
 
 
 def successes(info: Path, episodes: int) -> list[bool]:
-    found = [bool(s) for s in json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]]
+    found = episode_successes(info)
     if len(found) < episodes:
         raise SystemExit(f"{info} holds {len(found)} episodes, fewer than --episodes={episodes}")
     return found[:episodes]
@@ -62,10 +61,9 @@ def main() -> None:
 
 
 def pair_line(label: str, fast: list[bool], slow: list[bool]) -> str:
-    only_fast = sum(a and not b for a, b in zip(fast, slow, strict=True))
-    only_stock = sum(b and not a for a, b in zip(fast, slow, strict=True))
+    only_fast, only_stock, p = mcnemar(fast, slow)
     return (f"| {label} | {cell(sum(fast), len(fast))} | {cell(sum(slow), len(slow))} | {only_fast} / {only_stock} "
-            f"| {mcnemar(only_fast, only_stock):.2g} |")
+            f"| {p:.2g} |")
 
 
 if __name__ == "__main__":
