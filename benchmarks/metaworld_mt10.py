@@ -63,8 +63,12 @@ ROWS = ("jepa_wam", "act", "jepa_wam_lambda0", "diffusion")
 # lerobot-eval seeds episode i with seed + i whatever the batch, so the batch changes no episode (ACT's reach-v3 at
 # batch 1 repeats its first ten episodes at batch 10, rewards to 0.01). It changes the time: ten async envs on two
 # cores thrash, and a failing ACT episode takes 45 s at batch 10 against 13-23 s alone. jepa_wam's row ran at 10.
-EVAL_BATCH = {"jepa_wam": ("--eval.batch_size=10", "--eval.use_async_envs=true")} | {
-    row: ("--eval.batch_size=1", "--eval.use_async_envs=false") for row in ROWS[1:]}
+# Diffusion's sampler is compute-bound (10 passes of a 263M-parameter U-Net for each 32-step chunk: 3.5 s at batch 1,
+# 10 s at batch 10), so it runs ten envs in one process, stepped in turn: a failing episode costs about 27 s, not 66.
+EVAL_BATCH = {"jepa_wam": ("--eval.batch_size=10", "--eval.use_async_envs=true"),
+              "act": ("--eval.batch_size=1", "--eval.use_async_envs=false"),
+              "jepa_wam_lambda0": ("--eval.batch_size=1", "--eval.use_async_envs=false"),
+              "diffusion": ("--eval.batch_size=10", "--eval.use_async_envs=false")}
 
 
 def row_train_flags(row: str, root: Path) -> list[str]:
