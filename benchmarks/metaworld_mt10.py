@@ -64,7 +64,7 @@ ROWS = ("jepa_wam", "act", "jepa_wam_lambda0", "diffusion")
 # batch 1 repeats its first ten episodes at batch 10, rewards to 0.01). It changes the time: ten async envs on two
 # cores thrash, and a failing ACT episode takes 45 s at batch 10 against 13-23 s alone. jepa_wam's row ran at 10.
 # Diffusion's sampler is compute-bound (10 passes of a 263M-parameter U-Net for each 32-step chunk: 3.5 s at batch 1,
-# 10 s at batch 10), so it runs ten envs in one process, stepped in turn: a failing episode costs about 27 s, not 66.
+# 10 s at batch 10), so it runs ten envs in one process, stepped in turn: about 30 s an episode, not 80.
 EVAL_BATCH = {"jepa_wam": ("--eval.batch_size=10", "--eval.use_async_envs=true"),
               "act": ("--eval.batch_size=1", "--eval.use_async_envs=false"),
               "jepa_wam_lambda0": ("--eval.batch_size=1", "--eval.use_async_envs=false"),
