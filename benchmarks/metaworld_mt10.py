@@ -65,10 +65,9 @@ ROWS = ("jepa_wam", "act", "jepa_wam_lambda0", "diffusion")
 # cores thrash, and a failing ACT episode takes 45 s at batch 10 against 13-23 s alone. jepa_wam's row ran at 10.
 # Diffusion's sampler is compute-bound (10 passes of a 263M-parameter U-Net for each 32-step chunk: 3.5 s at batch 1,
 # 10 s at batch 10), so it runs ten envs in one process, stepped in turn: about 30 s an episode, not 80.
-EVAL_BATCH = {"jepa_wam": ("--eval.batch_size=10", "--eval.use_async_envs=true"),
-              "act": ("--eval.batch_size=1", "--eval.use_async_envs=false"),
-              "jepa_wam_lambda0": ("--eval.batch_size=1", "--eval.use_async_envs=false"),
-              "diffusion": ("--eval.batch_size=10", "--eval.use_async_envs=false")}
+EVAL_BATCH = {row: ("--eval.batch_size=1", "--eval.use_async_envs=false") for row in ROWS} | {
+    "jepa_wam": ("--eval.batch_size=10", "--eval.use_async_envs=true"),
+    "diffusion": ("--eval.batch_size=10", "--eval.use_async_envs=false")}
 
 
 def row_train_flags(row: str, root: Path) -> list[str]:
