@@ -20,12 +20,16 @@ and then holds its floor (5e-5) for the rest. The rows:
   `observation.environment_state`, which LeRobot's env never hands a policy. Diffusion's learning-rate warm-up
   shrinks with its run.
 
-It resumes: each stage leaves its output under --output_dir and is skipped when that is there, each task's
-evaluation included (ROW/eval/TASK/eval_info.json), so the same command goes on where it stopped. table.md holds
-every task evaluated so far.
+It resumes: each stage leaves its output under --output_dir and is skipped when that is there, so the same command
+goes on where it stopped. What the table is made of lives in the repo too (--record, docs/metaworld_mt10.json):
+each row's training (steps, flags, checkpoint digest) and each task's successes, episode by episode, and seconds,
+written as each finishes. On a machine without --output_dir a row is trained again for its recorded steps, its
+checkpoint must match the recorded digest (lerobot-train is deterministic on a CPU for a seed and a step count),
+and only the tasks missing from the record are evaluated. table.md holds every task evaluated so far.
 """
 
 import argparse
+import hashlib
 import json
 import math
 import re
@@ -47,6 +51,7 @@ from lerobot_policy_jepawam.cli.quickstart import (
     run_cli,
     write_backbones,
 )
+from lerobot_policy_jepawam.data.files import write_atomically
 from lerobot_policy_jepawam.sim.config import split_tasks
 from lerobot_policy_jepawam.sim.demos import video_backend
 
@@ -60,6 +65,8 @@ EPISODES = 50
 CALIBRATION_STEPS, CALIBRATION_LOG_FREQ, CALIBRATION_SKIP = 100, 10, 4
 PEER_FLAGS = ("--policy.device=cpu", "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null")
 ROWS = ("jepa_wam", "act", "jepa_wam_lambda0", "diffusion")
+RECORD = Path(__file__).parents[1] / "docs" / "metaworld_mt10.json"
+CHECKPOINT = "train/checkpoints/last/pretrained_model"
 # lerobot-eval seeds episode i with seed + i whatever the batch, so the batch changes no episode (ACT's reach-v3 at
 # batch 1 repeats its first ten episodes at batch 10, rewards to 0.01). It changes the time: ten async envs on two
 # cores thrash, and a failing ACT episode takes 45 s at batch 10 against 13-23 s alone. jepa_wam's row ran at 10.
@@ -127,16 +134,21 @@ def prepare(cfg: QuickstartConfig, root: Path) -> None:
         "--num_workers=1"], root / "features.log"))
 
 
-def train(row: str, root: Path, budget_s: float) -> dict:
-    """Calibrate, then train the row for the budget; -> its steps, time per step and wall minutes."""
+def train(row: str, root: Path, budget_s: float, recorded: dict | None = None) -> dict:
+    """Calibrate, then train the row for the budget, or for its `recorded` steps without calibrating; -> its steps,
+    time per step, wall minutes, flags and checkpoint digest."""
     out, flags = root / row, row_train_flags(row, root)
     out.mkdir(exist_ok=True)
     lerobot_train = [str(BIN / "lerobot-train"), "--seed=1", "--wandb.enable=false"]
-    shutil.rmtree(out / "calibration", ignore_errors=True)
-    log = run_cli([*lerobot_train, *flags, f"--steps={CALIBRATION_STEPS}", f"--log_freq={CALIBRATION_LOG_FREQ}",
-                   f"--save_freq={CALIBRATION_STEPS}", f"--output_dir={out / 'calibration'}"], out / "calibration.log")
-    step_s = seconds_per_step(log, CALIBRATION_LOG_FREQ, CALIBRATION_SKIP)
-    steps = max(CALIBRATION_STEPS, int(budget_s / step_s) // 10 * 10)
+    if recorded:
+        steps, step_s = recorded["steps"], recorded["calibrated_s_per_step"]
+    else:
+        shutil.rmtree(out / "calibration", ignore_errors=True)
+        log = run_cli([*lerobot_train, *flags, f"--steps={CALIBRATION_STEPS}", f"--log_freq={CALIBRATION_LOG_FREQ}",
+                       f"--save_freq={CALIBRATION_STEPS}", f"--output_dir={out / 'calibration'}"],
+                      out / "calibration.log")
+        step_s = seconds_per_step(log, CALIBRATION_LOG_FREQ, CALIBRATION_SKIP)
+        steps = max(CALIBRATION_STEPS, int(budget_s / step_s) // 10 * 10)
     if row == "diffusion":
         from lerobot.configs.train import TrainPipelineConfig
         from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
@@ -150,22 +162,47 @@ def train(row: str, root: Path, budget_s: float) -> dict:
     run_cli([*lerobot_train, *flags, f"--steps={steps}", "--log_freq=25", f"--save_freq={steps}",
              f"--output_dir={out / 'train'}"], out / "train.log")
     return {"steps": steps, "calibrated_s_per_step": round(step_s, 3),
-            "train_minutes": round((time.time() - start) / 60, 1), "flags": flags}
+            "train_minutes": round((time.time() - start) / 60, 1), "flags": flags, "checkpoint": digest(out)}
+
+
+def digest(out: Path) -> str:
+    """The sha256 of a row's trained weights."""
+    return hashlib.sha256((out / CHECKPOINT / "model.safetensors").read_bytes()).hexdigest()
+
+
+def trained(row: str, root: Path, budget_s: float, record: dict) -> dict:
+    """The row's training record: kept under --output_dir, else in the record, where a checkpoint trained again for
+    its recorded steps must be the recorded one before the row's recorded episodes may stand beside new ones."""
+    recorded = record.get(row, {}).get("train")
+    if recorded and not (root / row / CHECKPOINT / "model.safetensors").is_file():
+        (root / row / "train.json").unlink(missing_ok=True)
+    got = done(root / row / "train.json", lambda: train(row, root, budget_s, recorded))
+    if recorded and got["checkpoint"] != recorded["checkpoint"]:
+        raise SystemExit(f"{row}: its checkpoint ({got['checkpoint'][:12]}) is not the one its recorded episodes "
+                         f"came from ({recorded['checkpoint'][:12]}); remove \"{row}\" from the record to run "
+                         "the row anew")
+    return recorded or got
 
 
 def evaluate(row: str, task: str, root: Path) -> dict:
-    """lerobot-eval of the row's checkpoint on one task -> its eval_info.json."""
+    """lerobot-eval of the row's checkpoint on one task -> its successes, episode by episode, and its seconds."""
     out = root / row / "eval" / task
     out.parent.mkdir(parents=True, exist_ok=True)
     if not (out / "eval_info.json").is_file():
         shutil.rmtree(out, ignore_errors=True)
         deploy = ["--policy.deploy_only=true"] if row.startswith("jepa_wam") else []
         env = [f for f in eval_env_flags(BENCH, task) if not f.startswith("--eval.use_async_envs")]
-        run_cli([str(BIN / "lerobot-eval"), f"--policy.path={root / row / 'train/checkpoints/last/pretrained_model'}",
+        run_cli([str(BIN / "lerobot-eval"), f"--policy.path={root / row / CHECKPOINT}",
                  "--policy.device=cpu", *deploy, *env, f"--eval.n_episodes={EPISODES}", *EVAL_BATCH[row],
                  f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name={row}_{task}"],
                 root / row / "eval" / f"{task}.log")
-    return json.loads((out / "eval_info.json").read_text())
+    info = out / "eval_info.json"
+    return {"successes": episode_successes(info), "eval_s": round(json.loads(info.read_text())["overall"]["eval_s"])}
+
+
+def episode_successes(info: Path) -> list[bool]:
+    """An eval_info.json's successes, episode by episode."""
+    return [bool(s) for s in json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]]
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -176,11 +213,6 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 def cell(successes: int, n: int) -> str:
     low, high = wilson(successes, n)
     return f"{successes} / {n}, {100 * successes / n:.0f} % [{100 * low:.0f}–{100 * high:.0f}]"
-
-
-def episode_successes(info: Path) -> list[bool]:
-    """An eval_info.json's successes, episode by episode."""
-    return [bool(s) for s in json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]]
 
 
 def mcnemar(a: list[bool], b: list[bool]) -> tuple[int, int, float]:
@@ -209,14 +241,14 @@ def paired(episodes: dict, rows: list[str], tasks: list[str]) -> list[str]:
     return lines
 
 
-def table(root: Path, rows: list[str], tasks: list[str]) -> str:
+def table(record: dict, rows: list[str], tasks: list[str]) -> str:
     """Markdown: per task, per LeRobot difficulty group and over MT10, each row's successes with Wilson 95 %
     intervals, each row against the first on the same episodes, then each row's training."""
     from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
 
     group = {task: name for name, members in DIFFICULTY_TO_TASKS.items() for task in members}
-    episodes = {(row, task): episode_successes(info) for row in rows for task in tasks
-                if (info := root / row / "eval" / task / "eval_info.json").is_file()}
+    episodes = {(row, task): got["successes"] for row in rows for task in tasks
+                if (got := record.get(row, {}).get("tasks", {}).get(task))}
     lines = ["| task (LeRobot's group) | " + " | ".join(rows) + " |", "|---" * (len(rows) + 1) + "|"]
     pools = {f"{task} ({group.get(task, '?')})": [task] for task in tasks}
     pools |= {f"**{name}**": [t for t in tasks if group.get(t) == name] for name in DIFFICULTY_TO_TASKS}
@@ -233,9 +265,7 @@ def table(root: Path, rows: list[str], tasks: list[str]) -> str:
     lines += paired(episodes, rows, tasks)
     lines += ["", "| row | steps | batch | training wall time | s / step (calibration) |", "|---|---|---|---|---|"]
     for row in rows:
-        record = root / row / "train.json"
-        if record.is_file():
-            r = json.loads(record.read_text())
+        if r := record.get(row, {}).get("train"):
             batch = next((f.split("=")[1] for f in r["flags"] if f.startswith("--batch_size=")), "8")
             lines.append(f"| {row} | {r['steps']} | {batch} | {r['train_minutes']} min "
                          f"| {r['calibrated_s_per_step']} |")
@@ -247,24 +277,34 @@ def main() -> None:
     parser.add_argument("--output_dir", type=Path, default=Path("outputs/mt10"))
     parser.add_argument("--rows", default=",".join(ROWS), help=f"a comma list of {ROWS}, trained in that order")
     parser.add_argument("--budget_min", type=float, default=45.0, help="each row's training wall time")
+    parser.add_argument("--record", type=Path, default=RECORD, help="each row's training and episodes, kept in git")
     args = parser.parse_args()
     rows = [r.strip() for r in args.rows.split(",") if r.strip()]
     if bad := sorted(set(rows) - set(ROWS)):
         parser.error(f"--rows: unknown {bad}; choose from {ROWS}")
-    print(run(args.output_dir, rows, args.budget_min * 60))
+    print(run(args.output_dir, rows, args.budget_min * 60, args.record))
 
 
-def run(root: Path, rows: list[str], budget_s: float, tasks: str = "mt10", rollouts: str = ROLLOUTS) -> str:
+def run(root: Path, rows: list[str], budget_s: float, record_path: Path, tasks: str = "mt10",
+        rollouts: str = ROLLOUTS) -> str:
     """Every stage not yet done -> the table."""
     root.mkdir(parents=True, exist_ok=True)
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
     cfg = QuickstartConfig(output_dir=root, env=QuickstartEnv(type="metaworld"), tasks=tasks, num_episodes=rollouts,
                            encoder="random")
     prepare(cfg, root)
+    def save() -> None:
+        write_atomically(record_path, lambda tmp: tmp.write_text(json.dumps(record, indent=1) + "\n"))
+
     for row in rows:
-        done(root / row / "train.json", lambda row=row: train(row, root, budget_s))
+        entry = record.setdefault(row, {"train": None, "tasks": {}})
+        entry["train"] = trained(row, root, budget_s, record)
+        save()
         for task in split_tasks(cfg.tasks):
-            evaluate(row, task, root)
-            (root / "table.md").write_text(table(root, rows, split_tasks(cfg.tasks)))
+            if task not in entry["tasks"]:
+                entry["tasks"][task] = evaluate(row, task, root)
+                save()
+            (root / "table.md").write_text(table(record, rows, split_tasks(cfg.tasks)))
     return (root / "table.md").read_text()
 
 

@@ -168,17 +168,19 @@ def test_mt10_benchmark_resumes_and_tabulates_what_is_evaluated(tmp_path, monkey
         out = tmp_path / row / "eval" / task
         out.mkdir(parents=True)
         metrics = {"successes": [True] * wins + [False] * (50 - wins)}
-        (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}]}))
+        info = {"per_task": [{"metrics": metrics}], "overall": {"eval_s": 61.4}}
+        (out / "eval_info.json").write_text(json.dumps(info))
+        return {"successes": metrics["successes"], "eval_s": 61}
 
-    evaluated("act", "reach-v3", 25)
-    evaluated("act", "push-v3", 0)
-    evaluated("jepa_wam", "reach-v3", 50)
+    act = {"reach-v3": evaluated("act", "reach-v3", 25), "push-v3": evaluated("act", "push-v3", 0)}
+    record = {"act": {"tasks": act,
+                      "train": {"steps": 1200, "calibrated_s_per_step": 2.1, "train_minutes": 44.0,
+                                "flags": ["--policy.type=act"]}},
+              "jepa_wam": {"tasks": {"reach-v3": evaluated("jepa_wam", "reach-v3", 50)}}}
     # No checkpoint exists: a task already evaluated is read back, never run again.
-    assert sum(mt10.evaluate("act", "reach-v3", tmp_path)["per_task"][0]["metrics"]["successes"]) == 25
-    (tmp_path / "act" / "train.json").write_text(json.dumps(
-        {"steps": 1200, "calibrated_s_per_step": 2.1, "train_minutes": 44.0, "flags": ["--policy.type=act"]}))
+    assert mt10.evaluate("act", "reach-v3", tmp_path) == record["act"]["tasks"]["reach-v3"]
     rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:]
-            for line in mt10.table(tmp_path, ["act", "jepa_wam"], ["reach-v3", "push-v3"]).splitlines()
+            for line in mt10.table(record, ["act", "jepa_wam"], ["reach-v3", "push-v3"]).splitlines()
             if line.startswith("| ")}
     assert rows["reach-v3 (easy)"] == ["25 / 50, 50 % [37–63]", "50 / 50, 100 % [93–100] |"]
     assert rows["**hard**"] == ["0 / 50, 0 % [0–7]", "not yet |"]
@@ -186,6 +188,47 @@ def test_mt10_benchmark_resumes_and_tabulates_what_is_evaluated(tmp_path, monkey
     assert rows["act"] == ["1200", "8", "44.0 min", "2.1 |"]
     # Paired on reach's 50 shared episodes: jepa_wam solves the 25 act fails and act none that jepa_wam fails.
     assert rows["jepa_wam"] == ["1", "0", "25", "6e-08 |"]
+
+
+def test_mt10_record_resumes_a_row_on_a_new_machine(tmp_path, monkeypatch):
+    """The MT10 table's record outlives --output_dir: on a machine without it a row is trained again for its recorded
+    steps, without calibrating, and only its unrecorded tasks are evaluated, each written to the record as it
+    finishes; a checkpoint trained again that is not the recorded one stops the run by name."""
+    monkeypatch.syspath_prepend(SCRIPT.parent)
+    import metaworld_mt10 as mt10
+
+    monkeypatch.setattr(mt10, "prepare", lambda cfg, root: None)
+    trainings, evaluations, weights = [], [], ["abc"]
+
+    def train(row, root, budget_s, recorded):
+        (root / row).mkdir(parents=True, exist_ok=True)
+        trainings.append(recorded)
+        return {"steps": 10, "calibrated_s_per_step": 1.0, "train_minutes": 9.0, "flags": [], "checkpoint": weights[0]}
+
+    def evaluate(row, task, root):
+        evaluations.append(task)
+        assert json.loads(path.read_text())["act"]["tasks"].keys() == {"reach-v3"} | set(evaluations[:-1])
+        return {"successes": [True, False], "eval_s": 3}
+
+    monkeypatch.setattr(mt10, "train", train)
+    monkeypatch.setattr(mt10, "evaluate", evaluate)
+    recorded = {"steps": 7, "calibrated_s_per_step": 2.0, "train_minutes": 44.0, "flags": [], "checkpoint": "abc"}
+    path = tmp_path / "record.json"
+    path.write_text(json.dumps({"act": {"train": recorded, "tasks": {"reach-v3": {"successes": [True, True],
+                                                                                "eval_s": 2}}}}))
+    table = mt10.run(tmp_path / "out", ["act"], 60.0, path, tasks="reach-v3,push-v3,drawer-open-v3",
+                       rollouts="50")
+    assert trainings == [recorded] and evaluations == ["push-v3", "drawer-open-v3"]
+    saved = json.loads(path.read_text())["act"]
+    assert saved["train"] == recorded  # the recorded training stands: its steps, wall time and digest
+    assert saved["tasks"]["drawer-open-v3"] == {"successes": [True, False], "eval_s": 3}
+    assert "| **all tasks** | 4 / 6, 67 % [30–90] |" in table
+
+    weights[0] = "def"
+    (tmp_path / "out" / "act" / "train.json").unlink()
+    with pytest.raises(SystemExit, match=r'act: its checkpoint \(def\) is not .* \(abc\); remove "act"'):
+        mt10.run(tmp_path / "out", ["act"], 60.0, path, tasks="reach-v3,push-v3,drawer-open-v3",
+                       rollouts="50")
 
 
 def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypatch):
