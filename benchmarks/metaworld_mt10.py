@@ -1,14 +1,16 @@
 """jepa_wam beside LeRobot's `act` and `diffusion` on MetaWorld's MT10 (docs/metaworld.md's MT10 table).
 
     MUJOCO_GL=egl python benchmarks/metaworld_mt10.py --output_dir=outputs/mt10 [--rows=jepa_wam,act] [--budget_min=45]
+        [--steps=diffusion=430]
 
 Every row trains on the same demonstrations (MetaWorld's experts through LeRobot's env, the first 50 successful
 rollouts of each task at seed 1, as the hub dataset holds 50) for the same training wall time on this machine, and
 is evaluated by lerobot-eval on each task: 50 episodes at eval seed 1000, 500-step episodes that end on success,
 rendered as the quickstart renders (`--env.type=jepawam_metaworld`, 128 px, no shadows). A row's steps are its
-budget over its own time per step, measured on a 100-step run first. Each row keeps its policy's learning-rate
-schedule: ACT's is constant, diffusion's cosine decay spans its run, and the tiny preset's decays over 3,000 steps
-and then holds its floor (5e-5) for the rest. The rows:
+budget over its own time per step, measured on a 100-step run first, or given (--steps) to repeat a row on a
+machine of another speed. Each row keeps its policy's learning-rate schedule: ACT's is constant, diffusion's cosine
+decay spans its run, and the tiny preset's decays over 3,000 steps and then holds its floor (5e-5) for the rest.
+The rows:
 
 - `jepa_wam`: the quickstart's MetaWorld policy (tiny preset, random stand-in V-JEPA, chunk 16 re-planned every 8
   steps, δ = 32) at batch 32;
@@ -134,15 +136,14 @@ def prepare(cfg: QuickstartConfig, root: Path) -> None:
         "--num_workers=1"], root / "features.log"))
 
 
-def train(row: str, root: Path, budget_s: float, recorded: dict | None = None) -> dict:
-    """Calibrate, then train the row for the budget, or for its `recorded` steps without calibrating; -> its steps,
-    time per step, wall minutes, flags and checkpoint digest."""
+def train(row: str, root: Path, budget_s: float, steps: int | None = None) -> dict:
+    """Calibrate, then train the row for the budget, or for `steps` without calibrating; -> its steps, time per step
+    (None uncalibrated), wall minutes, flags and checkpoint digest."""
     out, flags = root / row, row_train_flags(row, root)
     out.mkdir(exist_ok=True)
     lerobot_train = [str(BIN / "lerobot-train"), "--seed=1", "--wandb.enable=false"]
-    if recorded:
-        steps, step_s = recorded["steps"], recorded["calibrated_s_per_step"]
-    else:
+    step_s = None
+    if steps is None:
         shutil.rmtree(out / "calibration", ignore_errors=True)
         log = run_cli([*lerobot_train, *flags, f"--steps={CALIBRATION_STEPS}", f"--log_freq={CALIBRATION_LOG_FREQ}",
                        f"--save_freq={CALIBRATION_STEPS}", f"--output_dir={out / 'calibration'}"],
@@ -161,7 +162,7 @@ def train(row: str, root: Path, budget_s: float, recorded: dict | None = None) -
     start = time.time()
     run_cli([*lerobot_train, *flags, f"--steps={steps}", "--log_freq=25", f"--save_freq={steps}",
              f"--output_dir={out / 'train'}"], out / "train.log")
-    return {"steps": steps, "calibrated_s_per_step": round(step_s, 3),
+    return {"steps": steps, "calibrated_s_per_step": step_s and round(step_s, 3),
             "train_minutes": round((time.time() - start) / 60, 1), "flags": flags, "checkpoint": digest(out)}
 
 
@@ -170,13 +171,15 @@ def digest(out: Path) -> str:
     return hashlib.sha256((out / CHECKPOINT / "model.safetensors").read_bytes()).hexdigest()
 
 
-def trained(row: str, root: Path, budget_s: float, record: dict) -> dict:
+def trained(row: str, root: Path, budget_s: float, record: dict, steps: int | None = None) -> dict:
     """The row's training record: kept under --output_dir, else in the record, where a checkpoint trained again for
-    its recorded steps must be the recorded one before the row's recorded episodes may stand beside new ones."""
+    its recorded steps must be the recorded one before the row's recorded episodes may stand beside new ones. A row
+    neither has trains for `steps`, or for the budget when None."""
     recorded = record.get(row, {}).get("train")
     if recorded and not (root / row / CHECKPOINT / "model.safetensors").is_file():
         (root / row / "train.json").unlink(missing_ok=True)
-    got = done(root / row / "train.json", lambda: train(row, root, budget_s, recorded))
+        steps = recorded["steps"]
+    got = done(root / row / "train.json", lambda: train(row, root, budget_s, steps))
     if recorded and got["checkpoint"] != recorded["checkpoint"]:
         raise SystemExit(f"{row}: its checkpoint ({got['checkpoint'][:12]}) is not the one its recorded episodes "
                          f"came from ({recorded['checkpoint'][:12]}); remove \"{row}\" from the record to run "
@@ -268,7 +271,7 @@ def table(record: dict, rows: list[str], tasks: list[str]) -> str:
         if r := record.get(row, {}).get("train"):
             batch = next((f.split("=")[1] for f in r["flags"] if f.startswith("--batch_size=")), "8")
             lines.append(f"| {row} | {r['steps']} | {batch} | {r['train_minutes']} min "
-                         f"| {r['calibrated_s_per_step']} |")
+                         f"| {r['calibrated_s_per_step'] or 'not calibrated'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -278,15 +281,23 @@ def main() -> None:
     parser.add_argument("--rows", default=",".join(ROWS), help=f"a comma list of {ROWS}, trained in that order")
     parser.add_argument("--budget_min", type=float, default=45.0, help="each row's training wall time")
     parser.add_argument("--record", type=Path, default=RECORD, help="each row's training and episodes, kept in git")
+    parser.add_argument("--steps", default="", help="ROW=N,...: train these rows for N steps instead of calibrating, "
+                        "to repeat a row of the table on a machine of another speed")
     args = parser.parse_args()
     rows = [r.strip() for r in args.rows.split(",") if r.strip()]
     if bad := sorted(set(rows) - set(ROWS)):
         parser.error(f"--rows: unknown {bad}; choose from {ROWS}")
-    print(run(args.output_dir, rows, args.budget_min * 60, args.record))
+    try:
+        steps = {row.strip(): int(n) for row, n in (pair.split("=") for pair in args.steps.split(",") if pair)}
+    except ValueError:
+        parser.error(f"--steps: {args.steps!r} must read ROW=N,... (e.g. --steps=diffusion=430)")
+    if bad := sorted(set(steps) - set(rows)):
+        parser.error(f"--steps: {bad} not in --rows {rows}")
+    print(run(args.output_dir, rows, args.budget_min * 60, args.record, steps))
 
 
-def run(root: Path, rows: list[str], budget_s: float, record_path: Path, tasks: str = "mt10",
-        rollouts: str = ROLLOUTS) -> str:
+def run(root: Path, rows: list[str], budget_s: float, record_path: Path, steps: dict[str, int] | None = None,
+        tasks: str = "mt10", rollouts: str = ROLLOUTS) -> str:
     """Every stage not yet done -> the table."""
     root.mkdir(parents=True, exist_ok=True)
     record = json.loads(record_path.read_text()) if record_path.is_file() else {}
@@ -298,7 +309,7 @@ def run(root: Path, rows: list[str], budget_s: float, record_path: Path, tasks: 
 
     for row in rows:
         entry = record.setdefault(row, {"train": None, "tasks": {}})
-        entry["train"] = trained(row, root, budget_s, record)
+        entry["train"] = trained(row, root, budget_s, record, (steps or {}).get(row))
         save()
         for task in split_tasks(cfg.tasks):
             if task not in entry["tasks"]:

@@ -200,9 +200,9 @@ def test_mt10_record_resumes_a_row_on_a_new_machine(tmp_path, monkeypatch):
     monkeypatch.setattr(mt10, "prepare", lambda cfg, root: None)
     trainings, evaluations, weights = [], [], ["abc"]
 
-    def train(row, root, budget_s, recorded):
+    def train(row, root, budget_s, steps):
         (root / row).mkdir(parents=True, exist_ok=True)
-        trainings.append(recorded)
+        trainings.append((row, steps))
         return {"steps": 10, "calibrated_s_per_step": 1.0, "train_minutes": 9.0, "flags": [], "checkpoint": weights[0]}
 
     def evaluate(row, task, root):
@@ -218,11 +218,18 @@ def test_mt10_record_resumes_a_row_on_a_new_machine(tmp_path, monkeypatch):
                                                                                 "eval_s": 2}}}}))
     table = mt10.run(tmp_path / "out", ["act"], 60.0, path, tasks="reach-v3,push-v3,drawer-open-v3",
                        rollouts="50")
-    assert trainings == [recorded] and evaluations == ["push-v3", "drawer-open-v3"]
+    assert trainings == [("act", 7)] and evaluations == ["push-v3", "drawer-open-v3"]
     saved = json.loads(path.read_text())["act"]
     assert saved["train"] == recorded  # the recorded training stands: its steps, wall time and digest
     assert saved["tasks"]["drawer-open-v3"] == {"successes": [True, False], "eval_s": 3}
     assert "| **all tasks** | 4 / 6, 67 % [30–90] |" in table
+
+    # A row the record lacks trains for the steps it is given; --steps must name rows that run.
+    mt10.run(tmp_path / "out", ["diffusion"], 60.0, path, {"diffusion": 430}, tasks="reach-v3", rollouts="50")
+    assert trainings[-1] == ("diffusion", 430)
+    bad = subprocess.run([sys.executable, str(SCRIPT.parent / "metaworld_mt10.py"), "--rows=act",
+                          "--steps=diffusion=4"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--steps: ['diffusion'] not in --rows ['act']" in bad.stderr
 
     weights[0] = "def"
     (tmp_path / "out" / "act" / "train.json").unlink()
