@@ -199,13 +199,22 @@ def evaluate(row: str, task: str, root: Path) -> dict:
                  "--policy.device=cpu", *deploy, *env, f"--eval.n_episodes={EPISODES}", *EVAL_BATCH[row],
                  f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name={row}_{task}"],
                 root / row / "eval" / f"{task}.log")
-    info = out / "eval_info.json"
-    return {"successes": episode_successes(info), "eval_s": round(json.loads(info.read_text())["overall"]["eval_s"])}
+    return outcome(out / "eval_info.json")
 
 
-def episode_successes(info: Path) -> list[bool]:
-    """An eval_info.json's successes, episode by episode."""
-    return [bool(s) for s in json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]]
+def outcome(info: Path) -> dict:
+    """An eval_info.json's successes, episode by episode, and its seconds: what the record keeps of a task."""
+    found = json.loads(info.read_text())
+    return {"successes": [bool(s) for s in found["per_task"][0]["metrics"]["successes"]],
+            "eval_s": round(found["overall"]["eval_s"])}
+
+
+def read_record(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def write_record(path: Path, record: dict) -> None:
+    write_atomically(path, lambda tmp: tmp.write_text(json.dumps(record, indent=1) + "\n"))
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -300,21 +309,18 @@ def run(root: Path, rows: list[str], budget_s: float, record_path: Path, steps: 
         tasks: str = "mt10", rollouts: str = ROLLOUTS) -> str:
     """Every stage not yet done -> the table."""
     root.mkdir(parents=True, exist_ok=True)
-    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    record = read_record(record_path)
     cfg = QuickstartConfig(output_dir=root, env=QuickstartEnv(type="metaworld"), tasks=tasks, num_episodes=rollouts,
                            encoder="random")
     prepare(cfg, root)
-    def save() -> None:
-        write_atomically(record_path, lambda tmp: tmp.write_text(json.dumps(record, indent=1) + "\n"))
-
     for row in rows:
         entry = record.setdefault(row, {"train": None, "tasks": {}})
         entry["train"] = trained(row, root, budget_s, record, (steps or {}).get(row))
-        save()
+        write_record(record_path, record)
         for task in split_tasks(cfg.tasks):
             if task not in entry["tasks"]:
                 entry["tasks"][task] = evaluate(row, task, root)
-                save()
+                write_record(record_path, record)
             (root / "table.md").write_text(table(record, rows, split_tasks(cfg.tasks)))
     return (root / "table.md").read_text()
 

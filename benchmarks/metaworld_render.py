@@ -9,54 +9,65 @@ evaluated on the stock env over the first `--episodes` episodes of each task at 
 the same episodes of its MT10 evaluation: lerobot-eval seeds episode i alike at any batch, so the two renders meet
 the same scenes and the episodes pair. The default tasks are those the row solves in part and at least half the time
 (where a render that hurt would show), and reach, whose goal marker is the smallest thing any MT10 task needs.
-Each task's `eval_info.json` is kept under --mt10_dir/jepa_wam/eval_stock, so the command resumes.
+Each task's stock evaluation joins the row in the MT10 record (docs/metaworld_mt10.json) as it finishes, so the
+command resumes, on a new machine too once benchmarks/metaworld_mt10.py has trained the row again.
 """
 
 import argparse
 from pathlib import Path
 
-from metaworld_mt10 import cell, episode_successes, mcnemar
+from metaworld_mt10 import CHECKPOINT, RECORD, cell, digest, mcnemar, outcome, read_record, write_record
 
 from lerobot_policy_jepawam.cli.quickstart import BIN, EVAL_SEED, run_cli
 
 
-def successes(info: Path, episodes: int) -> list[bool]:
-    found = episode_successes(info)
-    if len(found) < episodes:
-        raise SystemExit(f"{info} holds {len(found)} episodes, fewer than --episodes={episodes}")
-    return found[:episodes]
+def first(successes: list[bool], episodes: int, what: str) -> list[bool]:
+    if len(successes) < episodes:
+        raise SystemExit(f"{what} holds {len(successes)} episodes, fewer than --episodes={episodes}")
+    return successes[:episodes]
 
 
-def stock(checkpoint: Path, task: str, episodes: int, out: Path) -> Path:
-    """lerobot-eval on LeRobot's own `--env.type=metaworld`, unchanged -> its eval_info.json."""
+def stock(checkpoint: Path, task: str, episodes: int, out: Path) -> dict:
+    """lerobot-eval on LeRobot's own `--env.type=metaworld`, unchanged -> its successes and seconds."""
     if not (out / "eval_info.json").is_file():
         out.parent.mkdir(parents=True, exist_ok=True)
         run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
                  "--policy.deploy_only=true", "--env.type=metaworld", f"--env.task={task}",
                  f"--eval.n_episodes={episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
                  f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name=stock_{task}"], out.with_suffix(".log"))
-    return out / "eval_info.json"
+    return outcome(out / "eval_info.json")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--mt10_dir", type=Path, default=Path("outputs/mt10"))
+    parser.add_argument("--record", type=Path, default=RECORD, help="the MT10 record, which the stock rows join")
     parser.add_argument("--tasks", default="reach-v3,drawer-open-v3,button-press-topdown-v3,window-open-v3")
     parser.add_argument("--episodes", type=int, default=20)
     args = parser.parse_args()
-    row = args.mt10_dir / "jepa_wam"
+    record = read_record(args.record)
+    row, out = record.get("jepa_wam") or {}, args.mt10_dir / "jepa_wam"
+    if not row.get("train") or not (out / CHECKPOINT / "model.safetensors").is_file():
+        raise SystemExit(f"{args.record} holds no jepa_wam row trained under {args.mt10_dir}: run "
+                         f"benchmarks/metaworld_mt10.py --output_dir={args.mt10_dir} --rows=jepa_wam first")
+    if digest(out) != row["train"]["checkpoint"]:
+        raise SystemExit(f"{out / CHECKPOINT} is not the checkpoint of the recorded jepa_wam row")
     lines = ["| task | fast render (128 px, no shadows) | stock render (480 px, shadows) | episodes that differ "
              "(fast only / stock only) | exact McNemar p |", "|---|---|---|---|---|"]
     totals = {"fast": [], "stock": []}
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
-        fast = successes(row / "eval" / task / "eval_info.json", args.episodes)
-        slow = successes(stock(row / "train/checkpoints/last/pretrained_model", task, args.episodes,
-                               row / "eval_stock" / task), args.episodes)
+        if task not in row.get("tasks", {}):
+            raise SystemExit(f"the recorded jepa_wam row has no fast-render evaluation of {task} yet")
+        fast = first(row["tasks"][task]["successes"], args.episodes, f"jepa_wam's {task}")
+        if task not in row.setdefault("stock", {}):
+            row["stock"][task] = stock(out / CHECKPOINT, task, args.episodes, out / "eval_stock" / task)
+            write_record(args.record, record)
+        slow = first(row["stock"][task]["successes"], args.episodes, f"jepa_wam's stock {task}")
         totals["fast"] += fast
         totals["stock"] += slow
         lines.append(pair_line(task, fast, slow))
     lines.append(pair_line("**all**", totals["fast"], totals["stock"]))
-    (row / "render_table.md").write_text("\n".join(lines) + "\n")
+    (out / "render_table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -238,17 +238,40 @@ def test_mt10_record_resumes_a_row_on_a_new_machine(tmp_path, monkeypatch):
                        rollouts="50")
 
 
-def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypatch):
-    """The stock-against-fast render check: the first N episodes of each, paired, and a fast evaluation with fewer
-    episodes than asked for refused by name rather than compared on fewer."""
+def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypatch, capsys):
+    """The stock-against-fast render check: the first N episodes of each, paired; each stock task joins the MT10
+    record as it finishes and is not run again; no recorded row, too few episodes or a checkpoint that is not the
+    recorded row's is refused by name."""
     monkeypatch.syspath_prepend(SCRIPT.parent)
     import metaworld_render as render
 
     fast, stock = [True, True, False, False], [True, False, True, False]
     assert render.pair_line("reach-v3", fast, stock) == \
         "| reach-v3 | 2 / 4, 50 % [15–85] | 2 / 4, 50 % [15–85] | 1 / 1 | 1 |"
-    info = tmp_path / "eval_info.json"
-    info.write_text(json.dumps({"per_task": [{"metrics": {"successes": fast}}]}))
-    assert render.successes(info, 3) == [True, True, False]
-    with pytest.raises(SystemExit, match="holds 4 episodes, fewer than --episodes=20"):
-        render.successes(info, 20)
+    row, record = tmp_path / "mt10" / "jepa_wam", tmp_path / "record.json"
+
+    def check(episodes):
+        monkeypatch.setattr(sys, "argv", ["metaworld_render.py", f"--mt10_dir={row.parent}", f"--record={record}",
+                                          "--tasks=reach-v3", f"--episodes={episodes}"])
+        render.main()
+
+    with pytest.raises(SystemExit, match="holds no jepa_wam row trained under .* --rows=jepa_wam first"):
+        check(3)
+    weights = row / render.CHECKPOINT / "model.safetensors"
+    weights.parent.mkdir(parents=True)
+    weights.write_bytes(b"weights")
+    record.write_text(json.dumps({"jepa_wam": {"train": {"checkpoint": render.digest(row)},
+                                               "tasks": {"reach-v3": {"successes": fast, "eval_s": 1}}}}))
+    runs = []
+    monkeypatch.setattr(render, "stock", lambda checkpoint, task, n, out: runs.append(task) or
+                        {"successes": stock, "eval_s": 9})
+    check(3)
+    check(3)
+    assert runs == ["reach-v3"]
+    assert json.loads(record.read_text())["jepa_wam"]["stock"]["reach-v3"] == {"successes": stock, "eval_s": 9}
+    assert render.pair_line("reach-v3", fast[:3], stock[:3]) in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="jepa_wam's reach-v3 holds 4 episodes, fewer than --episodes=20"):
+        check(20)
+    weights.write_bytes(b"other weights")
+    with pytest.raises(SystemExit, match="is not the checkpoint of the recorded jepa_wam row"):
+        check(3)
