@@ -231,6 +231,9 @@ def test_mt10_record_resumes_a_row_on_a_new_machine(tmp_path, monkeypatch):
                           "--steps=diffusion=4"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--steps: ['diffusion'] not in --rows ['act']" in bad.stderr
 
+    with pytest.raises(SystemExit, match=r"--steps: act is recorded at 7 steps, not 99"):
+        mt10.run(tmp_path / "out", ["act"], 60.0, path, {"act": 99}, tasks="reach-v3", rollouts="50")
+
     weights[0] = "def"
     (tmp_path / "out" / "act" / "train.json").unlink()
     with pytest.raises(SystemExit, match=r'act: its checkpoint \(def\) is not .* \(abc\); remove "act"'):
