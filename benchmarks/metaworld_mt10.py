@@ -176,12 +176,13 @@ def trained(row: str, root: Path, budget_s: float, record: dict, steps: int | No
     its recorded steps must be the recorded one before the row's recorded episodes may stand beside new ones. A row
     neither has trains for `steps`, or for the budget when None."""
     recorded = record.get(row, {}).get("train")
-    if recorded and steps is not None and steps != recorded["steps"]:
-        raise SystemExit(f"--steps: {row} is recorded at {recorded['steps']} steps, not {steps}; remove \"{row}\" "
-                         "from the record to run the row anew")
-    if recorded and not (root / row / CHECKPOINT / "model.safetensors").is_file():
-        (root / row / "train.json").unlink(missing_ok=True)
+    if recorded:
+        if steps not in (None, recorded["steps"]):
+            raise SystemExit(f"--steps: {row} is recorded at {recorded['steps']} steps, not {steps}; remove "
+                             f"\"{row}\" from the record to run the row anew")
         steps = recorded["steps"]
+        if not (root / row / CHECKPOINT / "model.safetensors").is_file():
+            (root / row / "train.json").unlink(missing_ok=True)
     got = done(root / row / "train.json", lambda: train(row, root, budget_s, steps))
     if recorded and got["checkpoint"] != recorded["checkpoint"]:
         raise SystemExit(f"{row}: its checkpoint ({got['checkpoint'][:12]}) is not the one its recorded episodes "
