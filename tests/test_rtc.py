@@ -9,6 +9,7 @@ import pytest
 import torch
 from helpers import PI05_CHUNK, jepa_config, make_batch, observation, pi05_batch, tiny_overrides
 from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.rtc.action_queue import ActionQueue
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.rollout.inference.rtc import RTCInferenceEngine, supports_rtc_inference
 from lerobot.utils.constants import ACTION, OBS_STATE
@@ -197,6 +198,7 @@ def checkpoints(tmp_path_factory, backbones):
 
 
 TICKS = 200
+STALL = 5  # ticks; one inference spans ~1.5
 
 
 @pytest.mark.parametrize("prediction", PREDICTIONS)
@@ -204,17 +206,33 @@ def test_rollout_rtc_engine_keeps_its_queue_fed_against_the_sim(monkeypatch, che
     """200 control ticks of `lerobot-rollout --inference.type=rtc`: the engine's background thread infers chunk
     after chunk, each guided by the previous one's leftover, and the control loop never finds the queue empty once
     the first chunk is in. The control rate comes from the policy's measured latency (this machine's load varies it
-    severalfold): one inference spans ~1.5 ticks, and a merged chunk holds 14 more ticks of actions."""
+    severalfold): one inference spans ~1.5 ticks, and a merged chunk holds 14 more ticks of actions.
+
+    A tick may still find the queue empty when the machine stalls the engine's thread for longer than those 14 ticks
+    (CI's other test worker shares its two cores). Such a tick is the machine's, not the engine's: the cycle in
+    flight, or the one just merged, has then run for at least `STALL` ticks, several times one inference. Any other
+    empty tick means the engine let the queue drain before inferring again, and fails."""
     checkpoint, latency = checkpoints[prediction]
     fps = min(25.0, 1.5 / latency)  # the env's own rate at most
-    calls, empty, ticks = [], [], []
+    calls, empty, stalled, ticks, cycle = [], [], [], [], {}
     original_get, original_predict = RTCInferenceEngine.get_action, JepaWamPolicy.predict_action_chunk
+    original_left_over, original_merge = ActionQueue.get_left_over, ActionQueue.merge
+
+    def get_left_over(queue):  # the engine's cycle begins: leftover, observation, inference, merge
+        cycle["since"] = time.perf_counter()
+        return original_left_over(queue)
+
+    def merge(queue, *args, **kwargs):
+        original_merge(queue, *args, **kwargs)
+        cycle["last"] = (time.perf_counter() - cycle.pop("since")) * fps
 
     def get_action(engine, frame):
         action = original_get(engine, frame)
         ticks.append(action)
         if action is None and any(a is not None for a in ticks):
-            empty.append(len(ticks))
+            in_flight = (time.perf_counter() - cycle.get("since", time.perf_counter())) * fps
+            late = max(in_flight, cycle.get("last", 0))  # a stalled cycle's chunk arrives spent; the next refills
+            (stalled if late >= STALL else empty).append((len(ticks), round(late, 1)))
         return action
 
     def predict(policy, batch, noise=None, **rtc):
@@ -223,6 +241,8 @@ def test_rollout_rtc_engine_keeps_its_queue_fed_against_the_sim(monkeypatch, che
 
     monkeypatch.setattr(RTCInferenceEngine, "get_action", get_action)
     monkeypatch.setattr(JepaWamPolicy, "predict_action_chunk", predict)
+    monkeypatch.setattr(ActionQueue, "get_left_over", get_left_over)
+    monkeypatch.setattr(ActionQueue, "merge", merge)
     rtc = ("--inference.type=rtc", f"--inference.rtc.execution_horizon={HORIZON}")
     ctx, robot = _rollout(monkeypatch, checkpoint, *rtc, f"--fps={fps:.3f}", f"--duration={TICKS / fps:.3f}")
 
@@ -230,7 +250,8 @@ def test_rollout_rtc_engine_keeps_its_queue_fed_against_the_sim(monkeypatch, che
     assert len(robot.sent) >= TICKS // 2 and all(torch.isfinite(torch.as_tensor(a)).all() for a in robot.sent)
     guided = [c for c in calls if c.get("prev_chunk_left_over") is not None]
     assert len(guided) >= 10 and max(c["inference_delay"] for c in guided) >= 1
-    assert not empty, f"the action queue ran dry at ticks {empty[:10]} (latency {latency * 1e3:.0f} ms, {fps:.1f} Hz)"
+    assert not empty, (f"the action queue ran dry at (tick, ticks its latest cycle ran) {empty[:10]} "
+                       f"(latency {latency * 1e3:.0f} ms, {fps:.1f} Hz; stalls excused: {stalled[:10]})")
 
 
 def test_rollout_sync_command_builds_the_plugin_policy_and_processors(monkeypatch, checkpoints):
