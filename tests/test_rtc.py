@@ -230,7 +230,8 @@ def test_rollout_rtc_engine_keeps_its_queue_fed_against_the_sim(monkeypatch, che
         action = original_get(engine, frame)
         ticks.append(action)
         if action is None and any(a is not None for a in ticks):
-            in_flight = (time.perf_counter() - cycle.get("since", time.perf_counter())) * fps
+            now = time.perf_counter()
+            in_flight = (now - cycle.get("since", now)) * fps
             late = max(in_flight, cycle.get("last", 0))  # a stalled cycle's chunk arrives spent; the next refills
             (stalled if late >= STALL else empty).append((len(ticks), round(late, 1)))
         return action
