@@ -1,6 +1,7 @@
 """The MT10 jepa_wam row on LeRobot's stock MetaWorld render against the fast one it was evaluated on.
 
     MUJOCO_GL=egl python benchmarks/metaworld_render.py --mt10_dir=outputs/mt10 [--tasks=...] [--episodes=20]
+        [--render=stock | --render=SIZExSHADOW]
 
 The fast render (`--env.type=jepawam_metaworld`: 128 px, no shadows) is what the MT10 table and the quickstart use
 for speed; the stock one (`--env.type=metaworld`) is what a LeRobot user gets: 480 px with MetaWorld's 4096² shadow
@@ -11,6 +12,10 @@ the same scenes and the episodes pair. The default tasks are those the row solve
 (where a render that hurt would show), and reach, whose goal marker is the smallest thing any MT10 task needs.
 Each task's stock evaluation joins the row in the MT10 record (docs/metaworld_mt10.json) as it finishes, so the
 command resumes, on a new machine too once benchmarks/metaworld_mt10.py has trained the row again.
+
+`--render=480x0` (a frame side and a shadow-map side, through `--env.type=jepawam_metaworld`) evaluates one of the
+stock render's two differences at a time instead: 480 px without shadows, or 128x4096 the fast frame with
+MetaWorld's shadow map.
 """
 
 import argparse
@@ -27,14 +32,25 @@ def first(successes: list[bool], episodes: int, what: str) -> list[bool]:
     return successes[:episodes]
 
 
-def stock(checkpoint: Path, task: str, episodes: int, out: Path) -> dict:
-    """lerobot-eval on LeRobot's own `--env.type=metaworld`, unchanged -> its successes and seconds."""
+def env_flags(render: str) -> list[str]:
+    """`stock` or SIZExSHADOW -> lerobot-eval's env flags for that render."""
+    if render == "stock":
+        return ["--env.type=metaworld"]
+    size, _, shadow = render.partition("x")
+    if not (size.isdigit() and shadow.isdigit()):
+        raise SystemExit(f"--render: {render!r} must be `stock` or SIZExSHADOW (e.g. 480x0, 128x4096)")
+    return ["--env.type=jepawam_metaworld", f"--env.image_size={size}", f"--env.shadow_size={shadow}"]
+
+
+def stock(checkpoint: Path, task: str, episodes: int, out: Path, render: str = "stock") -> dict:
+    """lerobot-eval on LeRobot's own `--env.type=metaworld`, unchanged (or at another render) -> its successes and
+    seconds."""
     if not (out / "eval_info.json").is_file():
         out.parent.mkdir(parents=True, exist_ok=True)
         run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
-                 "--policy.deploy_only=true", "--env.type=metaworld", f"--env.task={task}",
+                 "--policy.deploy_only=true", *env_flags(render), f"--env.task={task}",
                  f"--eval.n_episodes={episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
-                 f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name=stock_{task}"], out.with_suffix(".log"))
+                 f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name={render}_{task}"], out.with_suffix(".log"))
     return outcome(out / "eval_info.json")
 
 
@@ -44,7 +60,10 @@ def main() -> None:
     parser.add_argument("--record", type=Path, default=RECORD, help="the MT10 record, which the stock rows join")
     parser.add_argument("--tasks", default="reach-v3,drawer-open-v3,button-press-topdown-v3,window-open-v3")
     parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--render", default="stock", help="`stock` (LeRobot's --env.type=metaworld) or SIZExSHADOW")
     args = parser.parse_args()
+    env_flags(args.render)
+    key = "stock" if args.render == "stock" else f"render_{args.render}"
     record = read_record(args.record)
     row, out = record.get("jepa_wam") or {}, args.mt10_dir / "jepa_wam"
     if not row.get("train") or not (out / CHECKPOINT / "model.safetensors").is_file():
@@ -52,22 +71,23 @@ def main() -> None:
                          f"benchmarks/metaworld_mt10.py --output_dir={args.mt10_dir} --rows=jepa_wam first")
     if digest(out) != row["train"]["checkpoint"]:
         raise SystemExit(f"{out / CHECKPOINT} is not the checkpoint of the recorded jepa_wam row")
-    lines = ["| task | fast render (128 px, no shadows) | stock render (480 px, shadows) | episodes that differ "
-             "(fast only / stock only) | exact McNemar p |", "|---|---|---|---|---|"]
+    other = "stock render (480 px, shadows)" if key == "stock" else f"render {args.render}"
+    lines = [f"| task | fast render (128 px, no shadows) | {other} | episodes that differ (fast only / other only) "
+             "| exact McNemar p |", "|---|---|---|---|---|"]
     totals = {"fast": [], "stock": []}
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         if task not in row.get("tasks", {}):
             raise SystemExit(f"the recorded jepa_wam row has no fast-render evaluation of {task} yet")
         fast = first(row["tasks"][task]["successes"], args.episodes, f"jepa_wam's {task}")
-        if task not in row.setdefault("stock", {}):
-            row["stock"][task] = stock(out / CHECKPOINT, task, args.episodes, out / "eval_stock" / task)
+        if task not in row.setdefault(key, {}):
+            row[key][task] = stock(out / CHECKPOINT, task, args.episodes, out / f"eval_{key}" / task, args.render)
             write_record(args.record, record)
-        slow = first(row["stock"][task]["successes"], args.episodes, f"jepa_wam's stock {task}")
+        slow = first(row[key][task]["successes"], args.episodes, f"jepa_wam's {key} {task}")
         totals["fast"] += fast
         totals["stock"] += slow
         lines.append(pair_line(task, fast, slow))
     lines.append(pair_line("**all**", totals["fast"], totals["stock"]))
-    (out / "render_table.md").write_text("\n".join(lines) + "\n")
+    (out / f"{key}_table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

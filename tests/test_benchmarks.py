@@ -243,8 +243,9 @@ def test_mt10_record_resumes_a_row_on_a_new_machine(tmp_path, monkeypatch):
 
 def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypatch, capsys):
     """The stock-against-fast render check: the first N episodes of each, paired; each stock task joins the MT10
-    record as it finishes and is not run again; no recorded row, too few episodes or a checkpoint that is not the
-    recorded row's is refused by name."""
+    record as it finishes and is not run again, and a render of one setting apart joins it under its own key; no
+    recorded row, too few episodes, a render that is not one or a checkpoint that is not the recorded row's is
+    refused by name."""
     monkeypatch.syspath_prepend(SCRIPT.parent)
     import metaworld_render as render
 
@@ -253,9 +254,9 @@ def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypa
         "| reach-v3 | 2 / 4, 50 % [15–85] | 2 / 4, 50 % [15–85] | 1 / 1 | 1 |"
     row, record = tmp_path / "mt10" / "jepa_wam", tmp_path / "record.json"
 
-    def check(episodes):
+    def check(episodes, render_flag="stock"):
         monkeypatch.setattr(sys, "argv", ["metaworld_render.py", f"--mt10_dir={row.parent}", f"--record={record}",
-                                          "--tasks=reach-v3", f"--episodes={episodes}"])
+                                          "--tasks=reach-v3", f"--episodes={episodes}", f"--render={render_flag}"])
         render.main()
 
     with pytest.raises(SystemExit, match="holds no jepa_wam row trained under .* --rows=jepa_wam first"):
@@ -266,12 +267,23 @@ def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypa
     record.write_text(json.dumps({"jepa_wam": {"train": {"checkpoint": render.digest(row)},
                                                "tasks": {"reach-v3": {"successes": fast, "eval_s": 1}}}}))
     runs = []
-    monkeypatch.setattr(render, "stock", lambda checkpoint, task, n, out: runs.append(task) or
-                        {"successes": stock, "eval_s": 9})
+
+    def evaluated(checkpoint, task, n, out, how):
+        runs.append((task, out.parent.name, how))
+        return {"successes": stock, "eval_s": 9}
+
+    monkeypatch.setattr(render, "stock", evaluated)
     check(3)
     check(3)
-    assert runs == ["reach-v3"]
-    assert json.loads(record.read_text())["jepa_wam"]["stock"]["reach-v3"] == {"successes": stock, "eval_s": 9}
+    check(3, "480x0")
+    assert runs == [("reach-v3", "eval_stock", "stock"), ("reach-v3", "eval_render_480x0", "480x0")]
+    saved = json.loads(record.read_text())["jepa_wam"]
+    assert saved["stock"]["reach-v3"] == saved["render_480x0"]["reach-v3"] == {"successes": stock, "eval_s": 9}
+    assert render.env_flags("stock") == ["--env.type=metaworld"]
+    assert render.env_flags("128x4096") == ["--env.type=jepawam_metaworld", "--env.image_size=128",
+                                            "--env.shadow_size=4096"]
+    with pytest.raises(SystemExit, match=r"--render: 'big' must be `stock` or SIZExSHADOW"):
+        check(3, "big")
     assert render.pair_line("reach-v3", fast[:3], stock[:3]) in capsys.readouterr().out
     with pytest.raises(SystemExit, match="jepa_wam's reach-v3 holds 4 episodes, fewer than --episodes=20"):
         check(20)
