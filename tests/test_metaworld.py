@@ -178,7 +178,8 @@ def test_a_frame_of_another_size_is_resized_as_the_encoder_does(make_config, cap
             current, _ = module.camera_frames(config, {OBS_IMAGE: big})
     assert torch.equal(current[:, 0], resize(big, (48, 48)))
     assert [r.getMessage() for r in caplog.records if "trained on" in r.getMessage()] == [
-        "`observation.image` arrives at 96x96, the policy was trained on 48x48 frames: each is resized to that."]
+        "`observation.image` arrives at 96x96, the policy was trained on 48x48 frames: each is resized to that; a "
+        "render unlike the one trained on can cost success."]
     with pytest.raises(ValueError, match="aspect ratio, H:W = 48:48"):
         module.camera_frames(config, {OBS_IMAGE: torch.rand(1, 3, 96, 64)})
     policy = JepaWamPolicy(config)

@@ -13,7 +13,8 @@ renderer are added; they change the pixels, not the view:
     lerobot-eval --env.type=jepawam_metaworld --env.task=reach-v3,push-v3 --policy.path=CHECKPOINT
 
 A policy trained on these frames also runs on LeRobot's stock env (`--env.type=metaworld`): jepa_wam resizes a frame
-of another size to the one it was trained on (`policies/jepa_wam/camera_frames.py`).
+of another size to the one it was trained on (`policies/jepa_wam/camera_frames.py`). It loses success there to the
+shadows it never saw (docs/metaworld.md), so train at the render you evaluate at.
 """
 
 import os

@@ -3,7 +3,7 @@
 
 A view of another size than the policy was trained on, at the same aspect ratio, is resized to the trained size
 as the encoder resizes every frame (`vjepa.resize`), and the log says so once: a policy trained on a fast 128-px
-render then runs on LeRobot's stock 480-px MetaWorld env as well."""
+render then runs on LeRobot's stock 480-px MetaWorld env as well, though at lower success (docs/metaworld.md)."""
 
 import logging
 from functools import cache
@@ -19,8 +19,8 @@ logger = logging.getLogger(__name__)
 
 @cache
 def _log_resize(key: str, size: tuple[int, int], trained: tuple[int, int]) -> None:
-    logger.warning("`%s` arrives at %dx%d, the policy was trained on %dx%d frames: each is resized to that.",
-                   key, *size, *trained)
+    logger.warning("`%s` arrives at %dx%d, the policy was trained on %dx%d frames: each is resized to that; a render "
+                   "unlike the one trained on can cost success.", key, *size, *trained)
 
 
 def camera_frames(config: JepaWamConfig, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
