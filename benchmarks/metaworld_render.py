@@ -42,8 +42,8 @@ def env_flags(render: str) -> list[str]:
     return ["--env.type=jepawam_metaworld", f"--env.image_size={size}", f"--env.shadow_size={shadow}"]
 
 
-def stock(checkpoint: Path, task: str, episodes: int, out: Path, render: str = "stock") -> dict:
-    """lerobot-eval on LeRobot's own `--env.type=metaworld`, unchanged (or at another render) -> its successes and
+def evaluate(checkpoint: Path, task: str, episodes: int, out: Path, render: str) -> dict:
+    """lerobot-eval at `render` (`stock`: LeRobot's own `--env.type=metaworld`, unchanged) -> its successes and
     seconds."""
     if not (out / "eval_info.json").is_file():
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -75,19 +75,19 @@ def main() -> None:
     other = "stock render (480 px, shadows)" if key == "stock" else f"render {only}"
     lines = [f"| task | fast render (128 px, no shadows) | {other} | episodes that differ (fast only / {only} only) "
              "| exact McNemar p |", "|---|---|---|---|---|"]
-    totals = {"fast": [], "stock": []}
+    totals = {"fast": [], "other": []}
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         if task not in row.get("tasks", {}):
             raise SystemExit(f"the recorded jepa_wam row has no fast-render evaluation of {task} yet")
         fast = first(row["tasks"][task]["successes"], args.episodes, f"jepa_wam's {task}")
         if task not in row.setdefault(key, {}):
-            row[key][task] = stock(out / CHECKPOINT, task, args.episodes, out / f"eval_{key}" / task, args.render)
+            row[key][task] = evaluate(out / CHECKPOINT, task, args.episodes, out / f"eval_{key}" / task, args.render)
             write_record(args.record, record)
-        slow = first(row[key][task]["successes"], args.episodes, f"jepa_wam's {key} {task}")
+        other_render = first(row[key][task]["successes"], args.episodes, f"jepa_wam's {key} {task}")
         totals["fast"] += fast
-        totals["stock"] += slow
-        lines.append(pair_line(task, fast, slow))
-    lines.append(pair_line("**all**", totals["fast"], totals["stock"]))
+        totals["other"] += other_render
+        lines.append(pair_line(task, fast, other_render))
+    lines.append(pair_line("**all**", totals["fast"], totals["other"]))
     (out / f"{key}_table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

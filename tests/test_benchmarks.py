@@ -272,7 +272,7 @@ def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypa
         runs.append((task, out.parent.name, how))
         return {"successes": stock, "eval_s": 9}
 
-    monkeypatch.setattr(render, "stock", evaluated)
+    monkeypatch.setattr(render, "evaluate", evaluated)
     check(3)
     check(3)
     check(3, "480x0")
