@@ -71,10 +71,9 @@ def main() -> None:
                          f"benchmarks/metaworld_mt10.py --output_dir={args.mt10_dir} --rows=jepa_wam first")
     if digest(out) != row["train"]["checkpoint"]:
         raise SystemExit(f"{out / CHECKPOINT} is not the checkpoint of the recorded jepa_wam row")
-    only = "stock" if key == "stock" else args.render
-    other = "stock render (480 px, shadows)" if key == "stock" else f"render {only}"
-    lines = [f"| task | fast render (128 px, no shadows) | {other} | episodes that differ (fast only / {only} only) "
-             "| exact McNemar p |", "|---|---|---|---|---|"]
+    other = "stock render (480 px, shadows)" if key == "stock" else f"render {args.render}"
+    lines = [f"| task | fast render (128 px, no shadows) | {other} | episodes that differ (fast only / "
+             f"{args.render} only) | exact McNemar p |", "|---|---|---|---|---|"]
     totals = {"fast": [], "other": []}
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         if task not in row.get("tasks", {}):
