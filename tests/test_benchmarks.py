@@ -290,3 +290,50 @@ def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypa
     weights.write_bytes(b"other weights")
     with pytest.raises(SystemExit, match="is not the checkpoint of the recorded jepa_wam row"):
         check(3)
+
+
+def test_quickstart_seeds_pairs_both_policies_on_each_seeds_episodes(tmp_path, monkeypatch):
+    """The quickstart's 2 × 50 evaluation: every (policy, seed, task) is evaluated once with the run's own env flags
+    and joins the record as it finishes; the table pools both seeds per task and over the tasks and pairs trained
+    with untrained; a run whose checkpoint is not the recorded one, a different --episodes and a run that has not
+    finished are refused by name."""
+    monkeypatch.syspath_prepend(SCRIPT.parent)
+    import quickstart_seeds as seeds
+
+    run, record = tmp_path / "run", tmp_path / "record.json"
+    with pytest.raises(SystemExit, match=r"results.json is missing: run `jepawam-quickstart --output_dir="):
+        seeds.run(run, [2000, 3000], 4, record)
+    flags = ["--env.type=jepawam_metaworld", "--env.image_size=128", "--env.task=reach-v3,push-v3"]
+    run.mkdir()
+    (run / "results.json").write_text(json.dumps({"plan": {"env": {"type": "metaworld"}, "tasks": "reach-v3,push-v3"},
+                                                  "eval_env_flags": flags}))
+    for policy, path in seeds.CHECKPOINTS.items():
+        (run / path).mkdir(parents=True)
+        (run / path / "model.safetensors").write_bytes(policy.encode())
+    wins = {("trained", 2000, "reach-v3"): 4, ("trained", 3000, "reach-v3"): 3, ("untrained", 3000, "reach-v3"): 1}
+    calls = []
+
+    def evaluated(checkpoint, env_flags, task, seed, episodes, out):
+        policy = "untrained" if "untrained" in checkpoint.parts else "trained"
+        calls.append((policy, seed, task, out.relative_to(run).as_posix()))
+        assert env_flags == flags and episodes == 4
+        n = wins.get((policy, seed, task), 0)
+        return {"successes": [True] * n + [False] * (4 - n), "eval_s": 1}
+
+    monkeypatch.setattr(seeds, "evaluate", evaluated)
+    table = seeds.run(run, [2000, 3000], 4, record)
+    assert len(calls) == 8 and calls[0] == ("untrained", 2000, "reach-v3", "eval_seeds/untrained_2000/reach-v3")
+    saved = json.loads(record.read_text())["metaworld"]
+    assert saved["episodes"]["trained"]["3000"]["reach-v3"]["successes"] == [True] * 3 + [False]
+    assert saved["checkpoints"]["trained"] == seeds.digest(run / seeds.CHECKPOINTS["trained"])
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:] for line in table.splitlines()[2:]}
+    # reach: untrained 1 / 8, trained 7 / 8 (4 at seed 2000, 3 at 3000), 6 episodes only the trained policy solves.
+    assert rows["reach-v3"] == ["1 / 8, 12 % [2–47]", "7 / 8, 88 % [53–98]", "4 / 3", "+75", "6 / 0", "0.031 |"]
+    assert rows["**all**"][2:4] == ["4 / 3", "+38"]
+    assert seeds.run(run, [2000, 3000], 4, record) == table and len(calls) == 8  # all recorded: nothing runs
+
+    with pytest.raises(SystemExit, match=r"--episodes: .* holds 4 episodes per seed for metaworld, not 50"):
+        seeds.run(run, [2000, 3000], 50, record)
+    (run / seeds.CHECKPOINTS["trained"] / "model.safetensors").write_bytes(b"retrained")
+    with pytest.raises(SystemExit, match=r'is not the trained checkpoint whose episodes .* remove "metaworld"'):
+        seeds.run(run, [2000, 3000], 4, record)
