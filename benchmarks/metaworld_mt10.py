@@ -163,12 +163,13 @@ def train(row: str, root: Path, budget_s: float, steps: int | None = None) -> di
     run_cli([*lerobot_train, *flags, f"--steps={steps}", "--log_freq=25", f"--save_freq={steps}",
              f"--output_dir={out / 'train'}"], out / "train.log")
     return {"steps": steps, "calibrated_s_per_step": step_s and round(step_s, 3),
-            "train_minutes": round((time.time() - start) / 60, 1), "flags": flags, "checkpoint": digest(out)}
+            "train_minutes": round((time.time() - start) / 60, 1), "flags": flags,
+            "checkpoint": digest(out / CHECKPOINT)}
 
 
-def digest(out: Path) -> str:
-    """The sha256 of a row's trained weights."""
-    return hashlib.sha256((out / CHECKPOINT / "model.safetensors").read_bytes()).hexdigest()
+def digest(checkpoint: Path) -> str:
+    """The sha256 of a checkpoint's weights."""
+    return hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).hexdigest()
 
 
 def trained(row: str, root: Path, budget_s: float, record: dict, steps: int | None = None) -> dict:
@@ -193,16 +194,21 @@ def trained(row: str, root: Path, budget_s: float, record: dict, steps: int | No
 
 def evaluate(row: str, task: str, root: Path) -> dict:
     """lerobot-eval of the row's checkpoint on one task -> its successes, episode by episode, and its seconds."""
-    out = root / row / "eval" / task
-    out.parent.mkdir(parents=True, exist_ok=True)
+    deploy = ["--policy.deploy_only=true"] if row.startswith("jepa_wam") else []
+    env = [f for f in eval_env_flags(BENCH, task) if not f.startswith("--eval.use_async_envs")]
+    return lerobot_eval(root / row / CHECKPOINT, [*deploy, *env, f"--eval.n_episodes={EPISODES}", *EVAL_BATCH[row],
+                                                  f"--seed={EVAL_SEED}", f"--job_name={row}_{task}"],
+                        root / row / "eval" / task)
+
+
+def lerobot_eval(checkpoint: Path, flags: list[str], out: Path) -> dict:
+    """lerobot-eval of `checkpoint` on the CPU with `flags` into `out`, its log beside it, unless `out` holds an
+    eval_info.json already (what a run cut short left there is cleared first) -> what the record keeps of it."""
     if not (out / "eval_info.json").is_file():
         shutil.rmtree(out, ignore_errors=True)
-        deploy = ["--policy.deploy_only=true"] if row.startswith("jepa_wam") else []
-        env = [f for f in eval_env_flags(BENCH, task) if not f.startswith("--eval.use_async_envs")]
-        run_cli([str(BIN / "lerobot-eval"), f"--policy.path={root / row / CHECKPOINT}",
-                 "--policy.device=cpu", *deploy, *env, f"--eval.n_episodes={EPISODES}", *EVAL_BATCH[row],
-                 f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name={row}_{task}"],
-                root / row / "eval" / f"{task}.log")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", *flags,
+                 f"--output_dir={out}"], out.with_suffix(".log"))
     return outcome(out / "eval_info.json")
 
 

@@ -21,9 +21,9 @@ MetaWorld's shadow map.
 import argparse
 from pathlib import Path
 
-from metaworld_mt10 import CHECKPOINT, RECORD, cell, digest, mcnemar, outcome, read_record, write_record
+from metaworld_mt10 import CHECKPOINT, RECORD, cell, digest, lerobot_eval, mcnemar, read_record, write_record
 
-from lerobot_policy_jepawam.cli.quickstart import BIN, EVAL_SEED, run_cli
+from lerobot_policy_jepawam.cli.quickstart import EVAL_SEED
 
 
 def first(successes: list[bool], episodes: int, what: str) -> list[bool]:
@@ -45,13 +45,10 @@ def env_flags(render: str) -> list[str]:
 def evaluate(checkpoint: Path, task: str, episodes: int, out: Path, render: str) -> dict:
     """lerobot-eval at `render` (`stock`: LeRobot's own `--env.type=metaworld`, unchanged) -> its successes and
     seconds."""
-    if not (out / "eval_info.json").is_file():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
-                 "--policy.deploy_only=true", *env_flags(render), f"--env.task={task}",
-                 f"--eval.n_episodes={episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
-                 f"--seed={EVAL_SEED}", f"--output_dir={out}", f"--job_name={render}_{task}"], out.with_suffix(".log"))
-    return outcome(out / "eval_info.json")
+    return lerobot_eval(checkpoint, ["--policy.deploy_only=true", *env_flags(render), f"--env.task={task}",
+                                     f"--eval.n_episodes={episodes}", "--eval.batch_size=1",
+                                     "--eval.use_async_envs=false", f"--seed={EVAL_SEED}",
+                                     f"--job_name={render}_{task}"], out)
 
 
 def main() -> None:
@@ -69,7 +66,7 @@ def main() -> None:
     if not row.get("train") or not (out / CHECKPOINT / "model.safetensors").is_file():
         raise SystemExit(f"{args.record} holds no jepa_wam row trained under {args.mt10_dir}: run "
                          f"benchmarks/metaworld_mt10.py --output_dir={args.mt10_dir} --rows=jepa_wam first")
-    if digest(out) != row["train"]["checkpoint"]:
+    if digest(out / CHECKPOINT) != row["train"]["checkpoint"]:
         raise SystemExit(f"{out / CHECKPOINT} is not the checkpoint of the recorded jepa_wam row")
     other = "stock render (480 px, shadows)" if key == "stock" else f"render {args.render}"
     lines = [f"| task | fast render (128 px, no shadows) | {other} | episodes that differ (fast only / "

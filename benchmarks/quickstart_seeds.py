@@ -15,33 +15,23 @@ same seed) trains the same weights bit for bit on a CPU, and a checkpoint that i
 """
 
 import argparse
-import hashlib
 import json
 from pathlib import Path
 
-from metaworld_mt10 import cell, mcnemar, outcome, read_record, write_record
+from metaworld_mt10 import cell, digest, lerobot_eval, mcnemar, read_record, write_record
 
-from lerobot_policy_jepawam.cli.quickstart import BIN, run_cli
 from lerobot_policy_jepawam.sim.config import split_tasks
 
 RECORD = Path(__file__).parents[1] / "docs" / "quickstart_episodes.json"
 CHECKPOINTS = {"untrained": "untrained/pretrained_model", "trained": "train/checkpoints/last/pretrained_model"}
 
 
-def digest(checkpoint: Path) -> str:
-    return hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).hexdigest()
-
-
 def evaluate(checkpoint: Path, env_flags: list[str], task: str, seed: int, episodes: int, out: Path) -> dict:
     """lerobot-eval of one policy on one task at one eval seed -> its successes, episode by episode, and seconds."""
-    if not (out / "eval_info.json").is_file():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        flags = [f for f in env_flags if not f.startswith("--env.task=")]
-        run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
-                 "--policy.deploy_only=true", *flags, f"--env.task={task}", f"--eval.n_episodes={episodes}",
-                 f"--eval.batch_size={min(episodes, 10)}", f"--seed={seed}", f"--output_dir={out}",
-                 f"--job_name={out.parent.name}_{task}"], out.with_suffix(".log"))
-    return outcome(out / "eval_info.json")
+    flags = [f for f in env_flags if not f.startswith("--env.task=")]
+    return lerobot_eval(checkpoint, ["--policy.deploy_only=true", *flags, f"--env.task={task}",
+                                     f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(episodes, 10)}",
+                                     f"--seed={seed}", f"--job_name={out.parent.name}_{task}"], out)
 
 
 def pair_line(label: str, untrained: list[bool], trained: list[bool], per_seed: list[list[bool]]) -> str:
@@ -82,17 +72,11 @@ def run(run_dir: Path, seeds: list[int], episodes: int, record_path: Path) -> st
                     write_record(record_path, record)
     lines = [f"| task | untrained | trained | trained at seed {' / '.join(map(str, seeds))} | points over untrained "
              "| episodes that differ (trained only / untrained only) | exact McNemar p |", "|---" * 7 + "|"]
-    pooled = {policy: [] for policy in CHECKPOINTS}
-    for task in tasks:
-        got = {policy: [entry["episodes"][policy][str(seed)][task]["successes"] for seed in seeds]
-               for policy in CHECKPOINTS}
-        flat = {policy: [s for per_seed in runs for s in per_seed] for policy, runs in got.items()}
-        for policy in CHECKPOINTS:
-            pooled[policy] += flat[policy]
-        lines.append(pair_line(task, flat["untrained"], flat["trained"], got["trained"]))
-    per_seed_all = [[s for task in tasks for s in entry["episodes"]["trained"][str(seed)][task]["successes"]]
-                    for seed in seeds]
-    lines.append(pair_line("**all**", pooled["untrained"], pooled["trained"], per_seed_all))
+    for label, members in [*((task, [task]) for task in tasks), ("**all**", tasks)]:
+        per_seed = {policy: [[s for task in members for s in entry["episodes"][policy][str(seed)][task]["successes"]]
+                             for seed in seeds] for policy in CHECKPOINTS}
+        pooled = {policy: [s for one_seed in runs for s in one_seed] for policy, runs in per_seed.items()}
+        lines.append(pair_line(label, pooled["untrained"], pooled["trained"], per_seed["trained"]))
     (run_dir / "seeds_table.md").write_text("\n".join(lines) + "\n")
     return "\n".join(lines)
 

@@ -264,7 +264,7 @@ def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypa
     weights = row / render.CHECKPOINT / "model.safetensors"
     weights.parent.mkdir(parents=True)
     weights.write_bytes(b"weights")
-    record.write_text(json.dumps({"jepa_wam": {"train": {"checkpoint": render.digest(row)},
+    record.write_text(json.dumps({"jepa_wam": {"train": {"checkpoint": render.digest(weights.parent)},
                                                "tasks": {"reach-v3": {"successes": fast, "eval_s": 1}}}}))
     runs = []
 
