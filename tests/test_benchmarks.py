@@ -337,3 +337,45 @@ def test_quickstart_seeds_pairs_both_policies_on_each_seeds_episodes(tmp_path, m
     (run / seeds.CHECKPOINTS["trained"] / "model.safetensors").write_bytes(b"retrained")
     with pytest.raises(SystemExit, match=r'is not the trained checkpoint whose episodes .* remove "metaworld"'):
         seeds.run(run, [2000, 3000], 4, record)
+
+
+def test_quickstart_stock_pairs_both_checkpoints_on_the_stock_env_with_the_fast_render(tmp_path, monkeypatch):
+    """The stock-render row: both checkpoints are evaluated once on LeRobot's own `--env.type=metaworld`, each
+    evaluation joins the record as it finishes, and each is paired with the recorded fast-render episodes of the
+    run's trained checkpoint at the same seed; a run without those episodes, or a stock-trained checkpoint that is
+    not the recorded one, is refused by name."""
+    monkeypatch.syspath_prepend(SCRIPT.parent)
+    import quickstart_stock as stock
+
+    run, out, record = tmp_path / "run", tmp_path / "run_stock", tmp_path / "record.json"
+    for root in (run, out):
+        (root / stock.CHECKPOINTS["trained"]).mkdir(parents=True)
+        (root / stock.CHECKPOINTS["trained"] / "model.safetensors").write_bytes(root.name.encode())
+    monkeypatch.setattr(stock, "train_at_stock_render", lambda _, out_dir: out_dir / stock.CHECKPOINTS["trained"])
+    with pytest.raises(SystemExit, match=r"holds no fast-render episodes of .* benchmarks/quickstart_seeds.py --run="):
+        stock.run(run, out, "reach-v3", 2000, 4, record)
+    fast = [True, True, True, False]
+    record.write_text(json.dumps({"metaworld": {
+        "checkpoints": {"trained": stock.digest(run / stock.CHECKPOINTS["trained"])},
+        "episodes": {"trained": {"2000": {"reach-v3": {"successes": fast, "eval_s": 1}}}}}}))
+    with pytest.raises(SystemExit, match="holds no 4 fast-render episodes of push-v3 at seed 2000"):
+        stock.run(run, out, "push-v3", 2000, 4, record)
+    calls = []
+
+    def evaluated(checkpoint, env_flags, task, seed, episodes, out_dir):
+        calls.append(checkpoint.relative_to(tmp_path).parts[0])
+        assert env_flags[0] == "--env.type=metaworld" and (task, seed) == ("reach-v3", 2000)  # LeRobot's own env
+        return {"successes": [False, True, False, False] if calls[-1] == "run" else fast, "eval_s": 1}
+
+    monkeypatch.setattr(stock, "evaluate", evaluated)
+    table = stock.run(run, out, "reach-v3", 2000, 4, record)
+    assert calls == ["run", "run_stock"]
+    rows = [line.split(" | ") for line in table.splitlines()[2:]]
+    assert rows[1] == ["| fast render", "LeRobot's stock env", "1 / 4, 25 % [5–70]", "2 / 0", "0.5 |"]
+    assert rows[2] == ["| stock render", "LeRobot's stock env", "3 / 4, 75 % [30–95]", "0 / 0", "1 |"]
+    saved = json.loads(record.read_text())["metaworld_stock"]
+    assert saved["episodes"]["fast_trained"]["2000"]["reach-v3"]["successes"] == [False, True, False, False]
+    assert stock.run(run, out, "reach-v3", 2000, 4, record) == table and len(calls) == 2  # recorded: nothing runs
+    (out / stock.CHECKPOINTS["trained"] / "model.safetensors").write_bytes(b"retrained")
+    with pytest.raises(SystemExit, match="is not the stock-trained checkpoint"):
+        stock.run(run, out, "reach-v3", 2000, 4, record)
