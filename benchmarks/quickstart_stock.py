@@ -75,8 +75,8 @@ def run(run_dir: Path, out: Path, task: str, seed: int, episodes: int, record_pa
             done[task] = evaluate(checkpoint, STOCK_ENV, task, seed, episodes, out / "eval" / f"{name}_{seed}" / task)
             write_record(record_path, record)
         cells[name] = done[task]["successes"]
-    lines = [f"| trained at | evaluated at | {task}, seed {seed} | episodes that differ (fast / fast only, this "
-             "only) | exact McNemar p |", "|---|---|---|---|---|",
+    lines = [f"| trained at | evaluated at | {task}, seed {seed} | episodes that differ from the first row (its "
+             "only / this row's only) | exact McNemar p |", "|---|---|---|---|---|",
              f"| fast render | fast render | {cell(sum(baseline['successes']), episodes)} | | |"]
     for name, label in (("fast_trained", "fast render"), ("stock_trained", "stock render")):
         only_fast, only_this, p = mcnemar(baseline["successes"], cells[name])
