@@ -23,7 +23,7 @@ from pathlib import Path
 from metaworld_mt10 import cell, digest, mcnemar, read_record, write_record
 from quickstart_seeds import CHECKPOINTS, RECORD, evaluate
 
-from lerobot_policy_jepawam.cli.quickstart import BIN, dataset_flags, jepa_wam_flags, run_cli
+from lerobot_policy_jepawam.cli.quickstart import cache_and_train
 
 STOCK_ENV = ["--env.type=metaworld", "--eval.use_async_envs=true"]  # LeRobot's own env, unchanged
 
@@ -41,16 +41,11 @@ def train_at_stock_render(run_dir: Path, out: Path) -> Path:
     cfg, demos = summary["plan"], summary["demos_per_task"]
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
-    repo_id, data, features = "local/jepawam_metaworld_stock", out / "data", out / "features"
+    repo_id, data = "local/jepawam_metaworld_stock", out / "data"
     kept = record_metaworld(MetaworldEnv(task=",".join(demos)), demos, repo_id, data, seed=cfg["seed"])
     print("expert success at the stock render:", kept, flush=True)
-    policy = jepa_wam_flags(run_dir / "backbones", cfg["policy_flags"])
-    run_cli([str(BIN / "jepawam-cache"), *policy, *dataset_flags(repo_id, data), f"--cache_dir={features}",
-             "--batch_size=64", "--num_workers=1"], out / "cache.log")
-    run_cli([str(BIN / "lerobot-train"), *policy, *dataset_flags(repo_id, data), f"--policy.feature_cache={features}",
-             f"--steps={cfg['steps']}", f"--batch_size={cfg['batch_size']}", f"--save_freq={cfg['steps']}",
-             f"--log_freq={max(1, min(25, cfg['steps']))}", "--num_workers=1", f"--seed={cfg['seed']}",
-             "--wandb.enable=false", f"--output_dir={out / 'train'}"], out / "train.log")
+    cache_and_train(out, run_dir / "backbones", cfg["policy_flags"], repo_id, data, cfg["steps"], cfg["batch_size"],
+                    cfg["seed"])
     return checkpoint
 
 

@@ -318,6 +318,24 @@ def record_demos(cfg: QuickstartConfig, data: Path) -> dict[str, float]:
     return record(demos, bench.repo_id, data, image_size=bench.image_size, video=False, seed=cfg.seed)
 
 
+def log_freq(steps: int) -> int:
+    return max(1, min(25, steps))
+
+
+def cache_and_train(out: Path, backbones: Path, policy_flags: list[str], repo_id: str, data: Path, steps: int,
+                    batch_size: int, seed: int) -> str:
+    """jepawam-cache, then lerobot-train on its features, of the dataset at `data` into `out` (features/, train/ and
+    their logs) -> the training log."""
+    # The frozen encoder runs once per frame here instead of twice per sample on every training step.
+    features, dataset = out / "features", dataset_flags(repo_id, data)
+    run_cli([str(BIN / "jepawam-cache"), *jepa_wam_flags(backbones, policy_flags), *dataset,
+             f"--cache_dir={features}", "--batch_size=64", "--num_workers=1"], out / "cache.log")
+    return run_cli([str(BIN / "lerobot-train"), *jepa_wam_flags(backbones, policy_flags), *dataset,
+                    f"--policy.feature_cache={features}", f"--steps={steps}", f"--batch_size={batch_size}",
+                    f"--save_freq={steps}", f"--log_freq={log_freq(steps)}", "--num_workers=1", f"--seed={seed}",
+                    "--wandb.enable=false", f"--output_dir={out / 'train'}"], out / "train.log")
+
+
 def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
     start, out, bench = time.time(), cfg.output_dir, cfg.benchmark
     backbones, data = out / "backbones", out / "data"
@@ -325,19 +343,9 @@ def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
     policy_flags = [*bench.policy_flags, *policy_flags]
     expert = record_demos(cfg, data)
 
-    # The frozen encoder runs once per frame here instead of twice per sample on every training step.
-    features = out / "features"
-    dataset = dataset_flags(bench.repo_id, data)
-    run_cli([str(BIN / "jepawam-cache"), *jepa_wam_flags(backbones, policy_flags), *dataset,
-             f"--cache_dir={features}", "--batch_size=64", "--num_workers=1"], out / "cache.log")
-
-    train_dir, log_freq = out / "train", max(1, min(25, cfg.steps))
-    log = run_cli([str(BIN / "lerobot-train"), *jepa_wam_flags(backbones, policy_flags), *dataset,
-                   f"--policy.feature_cache={features}", f"--steps={cfg.steps}", f"--batch_size={cfg.batch_size}",
-                   f"--save_freq={cfg.steps}", f"--log_freq={log_freq}", "--num_workers=1",
-                   f"--seed={cfg.seed}", "--wandb.enable=false", f"--output_dir={train_dir}"], out / "train.log")
-    _plot_losses(log, log_freq, out / "training_loss.png", bench.name)
-    trained = train_dir / "checkpoints" / "last" / "pretrained_model"
+    log = cache_and_train(out, backbones, policy_flags, bench.repo_id, data, cfg.steps, cfg.batch_size, cfg.seed)
+    _plot_losses(log, log_freq(cfg.steps), out / "training_loss.png", bench.name)
+    trained = out / "train" / "checkpoints" / "last" / "pretrained_model"
     untrained = _write_untrained(out / "untrained" / "pretrained_model", trained, bench.repo_id, data, cfg.seed)
 
     results = {"untrained": _evaluate("untrained", untrained, cfg), "trained": _evaluate("trained", trained, cfg)}
