@@ -34,7 +34,7 @@ from PIL import Image
 
 from lerobot_policy_jepawam.data.feature_cache import FeatureCache
 from lerobot_policy_jepawam.data.statistics import data_files, read_frames
-from lerobot_policy_jepawam.sim.config import STATE_DIM
+from lerobot_policy_jepawam.sim.tasks import STATE_DIM
 
 TARGETS = {  # name: (the column, the object's entries in it, the effector's entries in it)
     "fetch_block": (OBS_STATE, slice(STATE_DIM, STATE_DIM + 2), slice(0, 2)),  # the privileged state's block xy

@@ -36,8 +36,8 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import JepaWamPolicy
 from lerobot_policy_jepawam.policies.jepa_wam.processor_jepawam import make_jepa_wam_pre_post_processors
-from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, STATE_DIM
 from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv
+from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, STATE_DIM
 from lerobot_policy_jepawam.testing.tiny import write_tiny_qwen
 
 SCHEDULES = ("sync", "async", "rtc")

@@ -20,8 +20,8 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_jepawam.cli.fit_check import ridge_fit, ridge_predict
 from lerobot_policy_jepawam.data.statistics import global_statistics, lerobot_statistics, normalise, read_frames
-from lerobot_policy_jepawam.sim.config import TASK_NAMES
 from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv
+from lerobot_policy_jepawam.sim.tasks import TASK_NAMES
 
 
 def inputs(state: np.ndarray, stats: dict, clamp: bool) -> np.ndarray:

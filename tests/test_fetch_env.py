@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, STATE_DIM, TASK_NAMES, JepaWamFetchEnvConfig
+from lerobot_policy_jepawam.sim.config import JepaWamFetchEnvConfig
 from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv
-from lerobot_policy_jepawam.sim.tasks import TASKS, expert_action
+from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, STATE_DIM, TASK_NAMES, TASKS, expert_action
 
 
 @pytest.mark.parametrize("task", TASK_NAMES)

@@ -202,7 +202,7 @@ def fetch_checkpoint(make_config, tmp_path):
     """A tiny untrained JEPA-WAM for the Fetch env's features, saved with its processors."""
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_policy_jepawam.sim.config import STATE_DIM as FETCH_STATE
+    from lerobot_policy_jepawam.sim.tasks import STATE_DIM as FETCH_STATE
 
     config = make_config(camera_keys=FETCH_CAMERAS, input_features={
         **{cam: PolicyFeature(FeatureType.VISUAL, (3, 48, 48)) for cam in FETCH_CAMERAS},

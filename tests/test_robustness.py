@@ -9,10 +9,10 @@ import pytest
 import torch
 from helpers import assert_render_close, tiny_overrides
 
-from lerobot_policy_jepawam.sim.config import PERTURBATIONS, JepaWamFetchEnvConfig
+from lerobot_policy_jepawam.sim.config import JepaWamFetchEnvConfig
 from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv, scene_class
 from lerobot_policy_jepawam.sim.perturbations import PARAPHRASES, TRAINING_RANGE
-from lerobot_policy_jepawam.sim.tasks import TASKS
+from lerobot_policy_jepawam.sim.tasks import PERTURBATIONS, TASKS
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
 VISUAL = ("camera", "robot", "light", "background", "noise", "layout")

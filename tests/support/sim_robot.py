@@ -3,7 +3,7 @@ and feature plumbing) runs against the simulator where a robot would be connecte
 
 import numpy as np
 
-from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, STATE_DIM
+from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, STATE_DIM
 
 ACTION_NAMES = ("dx.vel", "dy.vel", "dz.vel", "gripper.pos")  # lerobot-rollout routes only `.pos`/`.vel` keys
 STATE_NAMES = tuple(f"proprio{i}.pos" for i in range(STATE_DIM))

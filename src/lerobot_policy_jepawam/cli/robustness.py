@@ -28,7 +28,8 @@ import numpy as np
 from lerobot.configs.eval import EvalPipelineConfig
 
 from lerobot_policy_jepawam.cli.common import fail, parse, saved_figure
-from lerobot_policy_jepawam.sim.config import PERTURBATION_LEVELS, PERTURBATIONS, JepaWamFetchEnvConfig, split_tasks
+from lerobot_policy_jepawam.sim.config import JepaWamFetchEnvConfig, split_tasks
+from lerobot_policy_jepawam.sim.tasks import PERTURBATION_LEVELS, PERTURBATIONS
 
 COLUMNS = dict(zip(PERTURBATIONS, ("Cam.", "Rob.", "Lang.", "Lit.", "Back.", "Noi.", "Lay."), strict=True))
 IN_DISTRIBUTION = "none"

@@ -10,32 +10,12 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_policy_jepawam.cli.common import switch
-from lerobot_policy_jepawam.sim.tasks import TASK_NAMES
-
-CAMERA_NAMES = ("front", "side")
-STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
-PRIVILEGED_DIM = 6  # block position (3, zeros in reach) and target position (3): a diagnostic, off by default
-# LIBERO-Plus's dimensions, in its table's column order; each has severity levels 1-3 (sim/perturbations.py).
-PERTURBATIONS = ("camera", "robot", "language", "light", "background", "noise", "layout")
-PERTURBATION_LEVELS = (1, 2, 3)
-
-
-def check_perturbation(dimension: str | None, level: int) -> None:
-    if dimension is not None and dimension not in PERTURBATIONS:
-        raise ValueError(f"unknown `env.perturbation` {dimension!r}: choose from {PERTURBATIONS} (or leave it unset)")
-    if level not in PERTURBATION_LEVELS:
-        raise ValueError(f"`env.perturbation_level` must be one of {PERTURBATION_LEVELS}, got {level!r}")
-    if dimension is None and level != 1:
-        raise ValueError("`env.perturbation_level` needs `env.perturbation` (e.g. --env.perturbation=light)")
+from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, TASK_NAMES, check_perturbation, state_dim
 
 
 def split_tasks(tasks: str | None) -> list[str]:
     """`"reach, push"` -> `["reach", "push"]`: the comma lists of `--env.task`."""
     return [t.strip() for t in (tasks or "").split(",") if t.strip()]
-
-
-def state_dim(privileged_state: bool = False) -> int:
-    return STATE_DIM + PRIVILEGED_DIM * privileged_state
 
 
 @EnvConfig.register_subclass("jepawam_fetch")
@@ -46,7 +26,7 @@ class JepaWamFetchEnvConfig(EnvConfig):
     fps: int = 25
     image_size: int = 128
     episode_length: int = 50
-    # Robustness evaluation, off by default: one of PERTURBATIONS at severity 1-3 (sim/perturbations.py).
+    # Robustness evaluation, off by default: one of tasks.PERTURBATIONS at severity 1-3 (sim/perturbations.py).
     perturbation: str | None = None
     perturbation_level: int = 1
     # Appends the block's and the target's true positions to the state: a diagnostic of the action pathway

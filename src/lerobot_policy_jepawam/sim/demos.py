@@ -34,7 +34,8 @@ from tqdm import tqdm
 
 from lerobot_policy_jepawam.cli.common import fail, parse, switch
 from lerobot_policy_jepawam.data.statistics import write_statistics
-from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, TASK_NAMES, JepaWamFetchEnvConfig, split_tasks, state_dim
+from lerobot_policy_jepawam.sim.config import JepaWamFetchEnvConfig, split_tasks
+from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, TASK_NAMES, state_dim
 
 Rollouts = Callable[[str, list[int]], Iterator[tuple[list[dict], bool]]]  # (task, seeds) -> (frames, success)
 

@@ -22,9 +22,8 @@ import numpy as np
 # gymnasium-robotics 1.4.2 prints a notice about its Adroit envs' rewards on import; these tasks use only Fetch.
 farama_notifications.notifications.pop("gymnasium_robotics", None)
 
-from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, state_dim
 from lerobot_policy_jepawam.sim.perturbations import Perturbation
-from lerobot_policy_jepawam.sim.tasks import TASKS
+from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, TASKS, state_dim
 
 CAMERAS = {  # name: (azimuth, elevation, distance) around the table centre, in CAMERA_NAMES order
     "front": (180.0, -45.0, 0.85),

@@ -27,7 +27,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from lerobot_policy_jepawam.sim.config import CAMERA_NAMES, PERTURBATIONS, check_perturbation
+from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, PERTURBATIONS, check_perturbation
 
 # Per-level upper bounds of each band; level L draws magnitudes in (bound[L-2], bound[L-1]], level 1 in
 # (bound[0]/2, bound[0]].

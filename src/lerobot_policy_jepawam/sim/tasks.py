@@ -1,4 +1,5 @@
-"""The Fetch language tasks (`TASKS`): each one's gymnasium-robotics scene, English instruction and scripted expert.
+"""The Fetch language tasks (`TASKS`): each one's gymnasium-robotics scene, English instruction and scripted expert,
+and what they all share: the two cameras, the state's layout and LIBERO-Plus's perturbation dimensions.
 
 The experts read the simulator's ground truth (`FetchLanguageEnv.privileged_state`) and are stateless, so they
 recover from perturbed states, which is what DART-style noisy demonstrations need. The scenes are named, not
@@ -11,6 +12,25 @@ from typing import NamedTuple
 import numpy as np
 
 STEP = 0.05  # Fetch moves the gripper by 5 cm per unit of action
+CAMERA_NAMES = ("front", "side")
+STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
+PRIVILEGED_DIM = 6  # block position (3, zeros in reach) and target position (3): a diagnostic, off by default
+# LIBERO-Plus's dimensions, in its table's column order; each has severity levels 1-3 (sim/perturbations.py).
+PERTURBATIONS = ("camera", "robot", "language", "light", "background", "noise", "layout")
+PERTURBATION_LEVELS = (1, 2, 3)
+
+
+def state_dim(privileged_state: bool = False) -> int:
+    return STATE_DIM + PRIVILEGED_DIM * privileged_state
+
+
+def check_perturbation(dimension: str | None, level: int) -> None:
+    if dimension is not None and dimension not in PERTURBATIONS:
+        raise ValueError(f"unknown `env.perturbation` {dimension!r}: choose from {PERTURBATIONS} (or leave it unset)")
+    if level not in PERTURBATION_LEVELS:
+        raise ValueError(f"`env.perturbation_level` must be one of {PERTURBATION_LEVELS}, got {level!r}")
+    if dimension is None and level != 1:
+        raise ValueError("`env.perturbation_level` needs `env.perturbation` (e.g. --env.perturbation=light)")
 
 
 def _toward(target: np.ndarray, grip: np.ndarray, gain: float = 1.0) -> np.ndarray:
