@@ -60,6 +60,7 @@ def test_tasks_are_v3_names_and_groups():
             metaworld_tasks(bad)
 
 
+@pytest.mark.slow
 def test_demos_are_lerobots_frames_in_the_hub_schema(demos):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.envs.metaworld import TASK_DESCRIPTIONS
@@ -95,6 +96,7 @@ def test_demos_are_lerobots_frames_in_the_hub_schema(demos):
     env.close()
 
 
+@pytest.mark.slow
 def test_the_position_probe_reads_a_tasks_goal_off_the_raw_observation(demos, tmp_path):
     """benchmarks/position_probe.py on MetaWorld demos: one task's frames, its goal from MetaWorld's raw observation
     (the mean's error printed as a baseline) and a probe on the frames' pixels; an unknown task is named."""
@@ -205,7 +207,7 @@ def test_async_envs_render_in_their_workers():
 
 
 @pytest.mark.slow
-def test_trained_at_128_px_then_evaluated_at_other_sizes(demos, backbones, tmp_path, monkeypatch):
+def test_trained_at_128_px_then_evaluated_at_other_sizes(demos, backbones, tmp_path):
     """lerobot-train on the demos with `--policy.preset=metaworld` (its camera without `--policy.camera_keys`), then
     lerobot-eval for one 500-step episode at 256 px, and LeRobot's stock env (480 px) through the functions
     lerobot-eval calls. (Stock `lerobot-eval --env.type=metaworld` for a 500-step episode renders 1,000 frames with
@@ -231,7 +233,6 @@ def test_trained_at_128_px_then_evaluated_at_other_sizes(demos, backbones, tmp_p
     assert json.loads((out / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
     assert len(re.findall(r"arrives at 256x256, the policy was trained on 128x128", log)) == 1, log[-3000:]
 
-    monkeypatch.setenv("MUJOCO_GL", "egl")  # LeRobot's env picks no backend; without a display GLFW fails
     policy = JepaWamPolicy.from_pretrained(checkpoint)
     preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=checkpoint)
     env = MetaworldEnvConfig(task="reach-v3").create_envs(n_envs=1)["reach-v3"][0]
