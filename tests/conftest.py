@@ -13,12 +13,13 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
+from lerobot_policy_jepawam.sim.metaworld import headless
 from lerobot_policy_jepawam.testing.tiny import write_tiny_qwen, write_tiny_vjepa
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-# LeRobot's stock MetaWorld env chooses no GL backend, and without a display MuJoCo's default (GLFW) fails: a test
-# of it passed only after another in the same worker had imported a module of ours that chooses EGL.
-os.environ.setdefault("MUJOCO_GL", "egl")
+# Tests render LeRobot's stock MetaWorld env too, which chooses no GL backend: without this, one passed only after
+# another in the same worker had imported a module of ours that chooses EGL.
+headless()
 # torch.compile's kernels go to a cache of this checkout: a process killed while writing one into the machine-wide
 # /tmp/torchinductor_<user> leaves a truncated kernel there that fails every later run ("file too short").
 os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(Path(__file__).parents[1] / ".pytest_cache" / "torchinductor"))
