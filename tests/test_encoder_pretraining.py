@@ -6,8 +6,9 @@ import pytest
 import torch
 from helpers import CAMERAS, write_dataset
 
-from lerobot_policy_jepawam.cli.pretrain_encoder import block_masks, main, visible_indices
+from lerobot_policy_jepawam.cli.pretrain_encoder import main
 from lerobot_policy_jepawam.cli.quickstart import PRETRAINED_ENCODER
+from lerobot_policy_jepawam.models.pretraining import block_masks, visible_indices
 from lerobot_policy_jepawam.models.vjepa import build_encoder, load_checkpoint_file, load_pretrained
 
 
