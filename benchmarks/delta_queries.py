@@ -31,7 +31,7 @@ from spread import spread
 from lerobot_policy_jepawam.cli.quickstart import BENCHMARKS, QWEN_DIR, VJEPA_FILE
 from lerobot_policy_jepawam.compat.delta_queries import LEROBOT_QUERY, query_columns
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
-from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
+from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
 
 BIN = Path(sys.executable).parent
 REPO_ID = BENCHMARKS["jepawam_fetch"].repo_id

@@ -4,8 +4,8 @@
 
 Times the full-size policy's largest matmuls (Qwen2.5-0.5B's MLP and V-JEPA ViT-L's, at the tokens of one
 two-view step) in fp32, under bf16 autocast over fp32 weights (training), and on weights held in bf16
-(`modeling_jepawam.hold_frozen_weights`, deployment), alternating the three, and prints each one's ratio to fp32
-beside what `modeling_jepawam.cpu_has_native` decides for this CPU.
+(`precision.hold_frozen_weights`, deployment), alternating the three, and prints each one's ratio to fp32
+beside what `precision.cpu_has_native` decides for this CPU.
 """
 
 import argparse
@@ -15,7 +15,7 @@ import torch
 from spread import spread
 from torch import nn
 
-from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
+from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
 
 # (name, tokens, in features, out features): one step's two views of 24x24 patches, with the instruction and the
 # 64 action placeholders for Qwen.

@@ -191,7 +191,7 @@ def compute_name(dtype: torch.dtype | None) -> str:
 def deployed_precision(config, device: str, module: torch.nn.Module):
     """What `deploy_only` does to JEPA-WAM, done to one of its parts timed alone (`prepare_for_deployment`: LoRA
     merged, weights held in bf16 where bf16 is native), and the autocast to run it under."""
-    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import (
+    from lerobot_policy_jepawam.policies.jepa_wam.precision import (
         compute_autocast,
         compute_dtype,
         prepare_for_deployment,
@@ -593,7 +593,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> None:
-    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
+    from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
 
     args = parse_args(argv)
     if args.repeats < 1 or args.warmup < 0:

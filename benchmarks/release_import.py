@@ -27,7 +27,7 @@ from pathlib import Path
 
 import torch
 
-from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
+from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
 
 RELEASE_SCHEMA = Path(__file__).parents[1] / "tests" / "artifacts" / "release_schema" / "config.json"
 RUN = json.loads(RELEASE_SCHEMA.read_text())["run_id"]

@@ -142,7 +142,7 @@ def run(size: str, workdir: Path, steps: int, warmup: int, dtype: str) -> dict:
 
 
 def main(argv=None) -> None:
-    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
+    from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", nargs="+", choices=list(SIZES), default=["quickstart", "full"])

@@ -48,7 +48,7 @@ def printed_table(log: str) -> tuple[str, dict]:
 
 @pytest.mark.slow  # ~30 s of CPU: a process per row, the random backbones written first
 def test_tiny_latency_benchmark(tmp_path):
-    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
+    from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
 
     out_json = tmp_path / "latency.json"
     # Three views here, two in the bf16 run below: each row is a process of its own, so one setting each.
@@ -87,7 +87,7 @@ def test_tiny_latency_benchmark(tmp_path):
 
 @pytest.mark.slow
 def test_tiny_latency_benchmark_in_bf16(tmp_path):
-    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import cpu_has_native
+    from lerobot_policy_jepawam.policies.jepa_wam.precision import cpu_has_native
 
     out_json = tmp_path / "latency.json"
     _run([sys.executable, str(SCRIPT), "--tiny", "--repeats", "1", "--warmup", "0", "--views", "2", "--dtype",
@@ -105,7 +105,7 @@ def test_tiny_latency_benchmark_in_bf16(tmp_path):
 
 
 def test_tiny_train_step_benchmark(tmp_path):
-    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import describe_cpu
+    from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
     out_json = tmp_path / "train_step.json"
     log = _run([sys.executable, str(SCRIPT.with_name("train_step.py")), "--size", "tiny", "--steps", "1",
                 "--warmup", "1", "--workdir", str(tmp_path), "--json", str(out_json)], timeout=120)

@@ -84,11 +84,11 @@ def test_a_cache_made_with_other_settings_is_refused(backbones, data, tmp_path):
 
 
 def test_a_bf16_policy_reads_a_cache_built_in_fp32_and_builds_its_own(backbones, data, tmp_path, monkeypatch):
-    from lerobot_policy_jepawam.policies.jepa_wam import modeling_jepawam
+    from lerobot_policy_jepawam.policies.jepa_wam import precision
 
     policy, pre, meta = dataset_policy(dataset_config(backbones), data)
     build_cache(tmp_path / "fp32", policy, pre, meta, data)
-    monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: True)
+    monkeypatch.setattr(precision, "cpu_has_native", lambda dtype: True)
     half, _, _ = dataset_policy(dataset_config(backbones, dtype="bfloat16", feature_cache=str(tmp_path / "fp32")), data)
     half.load_state_dict(policy.state_dict())
     assert half.model.encoder.blocks[0].attn.qkv.weight.dtype == torch.bfloat16  # held, yet the same weights' hash

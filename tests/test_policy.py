@@ -244,14 +244,14 @@ def test_cached_condition_keys_values_match_the_plain_euler_loop(make_config):
 
 
 def test_half_precision_only_where_native(make_config, monkeypatch):
-    from lerobot_policy_jepawam.policies.jepa_wam import modeling_jepawam
-    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import compute_dtype
+    from lerobot_policy_jepawam.policies.jepa_wam import precision
+    from lerobot_policy_jepawam.policies.jepa_wam.precision import compute_dtype
 
     assert compute_dtype(make_config(dtype="bfloat16"), "cuda") is torch.bfloat16
     assert compute_dtype(make_config(dtype="float16"), "cuda") is torch.float16
     assert compute_dtype(make_config(dtype="float32"), "cuda") is None
     for native in (True, False):
-        monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype, native=native: native)
+        monkeypatch.setattr(precision, "cpu_has_native", lambda dtype, native=native: native)
         assert compute_dtype(make_config(dtype="bfloat16"), "cpu") is (torch.bfloat16 if native else None)
     assert compute_dtype(make_config(dtype="float32"), "cpu") is None
 
@@ -265,8 +265,8 @@ ARM_CPUINFO = "processor\t: 0\nFeatures\t: fp asimd asimdhp bf16 sve\nCPU part\t
 
 def test_half_precision_is_native_only_under_its_cpu_flags(tmp_path, monkeypatch):
     """Plain AVX-512, where torch's mkldnn check says bf16 is supported and oneDNN emulates it, is not native."""
-    from lerobot_policy_jepawam.policies.jepa_wam import modeling_jepawam
-    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import cpu_flags, cpu_has_native
+    from lerobot_policy_jepawam.policies.jepa_wam import precision
+    from lerobot_policy_jepawam.policies.jepa_wam.precision import cpu_flags, cpu_has_native
 
     (tmp_path / "x86").write_text(X86_CPUINFO)
     (tmp_path / "arm").write_text(ARM_CPUINFO)
@@ -276,13 +276,13 @@ def test_half_precision_is_native_only_under_its_cpu_flags(tmp_path, monkeypatch
     for flags, bf16, fp16 in [(cpu_flags(tmp_path / "x86"), False, False), ({"avx512f", "avx512_bf16"}, True, False),
                               ({"amx_bf16", "amx_fp16"}, True, True), ({"avx512_fp16"}, False, True),
                               (cpu_flags(tmp_path / "arm"), True, True), (set(), False, False)]:
-        monkeypatch.setattr(modeling_jepawam, "cpu_flags", lambda flags=flags: flags)
+        monkeypatch.setattr(precision, "cpu_flags", lambda flags=flags: flags)
         assert (cpu_has_native(torch.bfloat16), cpu_has_native(torch.float16)) == (bf16, fp16), flags
 
 
 def test_bf16_policy_holds_frozen_weights_in_bf16_without_changing_a_result(make_config, monkeypatch, tmp_path):
     from lerobot_policy_jepawam.data.feature_cache import encoder_fingerprint
-    from lerobot_policy_jepawam.policies.jepa_wam import modeling_jepawam
+    from lerobot_policy_jepawam.policies.jepa_wam import precision
 
     obs, noise, batch = observation(make_batch()), torch.randn(2, 4, 4), make_batch()
     fp32 = _policy(make_config).eval()
@@ -291,7 +291,7 @@ def test_bf16_policy_holds_frozen_weights_in_bf16_without_changing_a_result(make
         reference_bf16 = fp32.predict_action_chunk(obs, noise=noise)
         reference_loss = fp32.train().forward(batch)[0]
     for native in (True, False):
-        monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype, native=native: native)
+        monkeypatch.setattr(precision, "cpu_has_native", lambda dtype, native=native: native)
         half = _policy(make_config, dtype="bfloat16")
         half.load_state_dict(fp32.state_dict())
         actions = half.eval().predict_action_chunk(obs, noise=noise)
@@ -309,7 +309,7 @@ def test_bf16_policy_holds_frozen_weights_in_bf16_without_changing_a_result(make
             assert fp32_kept.dtype == torch.float32
         assert encoder_fingerprint(half.model.encoder) == encoder_fingerprint(fp32.model.encoder)
     # The held policy as set up last (native) trains with the same loss, and its checkpoint holds the bf16 weights.
-    monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: True)
+    monkeypatch.setattr(precision, "cpu_has_native", lambda dtype: True)
     half = _policy(make_config, dtype="bfloat16")
     half.load_state_dict(fp32.state_dict())
     loss, _ = half.train().forward(batch)
@@ -317,7 +317,7 @@ def test_bf16_policy_holds_frozen_weights_in_bf16_without_changing_a_result(make
     loss.backward()
     assert all(p.grad is not None for p in half.parameters() if p.requires_grad)
     half.save_pretrained(tmp_path / "ckpt")
-    monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: False)
+    monkeypatch.setattr(precision, "cpu_has_native", lambda dtype: False)
     loaded = JepaWamPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.compute_dtype is None and all(p.dtype == torch.float32 for p in loaded.parameters())
     weight = "model.encoder.blocks.0.attn.qkv.weight"
@@ -368,9 +368,9 @@ def test_compiled_policy_acts_as_the_eager_one_and_trains(make_config):
 
 def test_deploy_only_merges_lora_holds_every_matrix_in_bf16_and_acts_as_the_trained_policy(make_config, monkeypatch,
                                                                                           tmp_path):
-    from lerobot_policy_jepawam.policies.jepa_wam import modeling_jepawam
+    from lerobot_policy_jepawam.policies.jepa_wam import precision
 
-    monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: True)
+    monkeypatch.setattr(precision, "cpu_has_native", lambda dtype: True)
     trained = _policy(make_config, dtype="bfloat16").eval()
     lora_b = [m.weight for name, m in trained.named_modules() if name.endswith("lora_B.default")]
     with torch.no_grad():  # as after training: a LoRA that changes Qwen (it starts at zero)
@@ -406,9 +406,9 @@ def test_deploy_only_merges_lora_holds_every_matrix_in_bf16_and_acts_as_the_trai
 
 
 def test_deploy_only_without_lora_is_bit_exact_with_the_trainable_policy(make_config, monkeypatch):
-    from lerobot_policy_jepawam.policies.jepa_wam import modeling_jepawam
+    from lerobot_policy_jepawam.policies.jepa_wam import precision
 
-    monkeypatch.setattr(modeling_jepawam, "cpu_has_native", lambda dtype: True)
+    monkeypatch.setattr(precision, "cpu_has_native", lambda dtype: True)
     trainable = _policy(make_config, dtype="bfloat16", use_lora=False).eval()
     deployed = _policy(make_config, dtype="bfloat16", use_lora=False, deploy_only=True)
     deployed.load_state_dict(trainable.state_dict())  # fp32 masters rounded into the held bf16 weights

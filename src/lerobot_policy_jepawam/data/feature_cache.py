@@ -42,7 +42,7 @@ DTYPES = {"float16": (torch.float16, np.float16), "bfloat16": (torch.bfloat16, n
 
 def encoder_fingerprint(encoder: VJEPAEncoder) -> str:
     """sha256 of the encoder's weights rounded to bf16: names the features, whatever file or seed the weights came
-    from, and whether the policy holds them in fp32 or in bf16 (`modeling_jepawam.hold_frozen_weights`)."""
+    from, and whether the policy holds them in fp32 or in bf16 (`precision.hold_frozen_weights`)."""
     digest = hashlib.sha256()
     for name, tensor in sorted(encoder.state_dict().items()):
         digest.update(name.encode())

@@ -176,14 +176,14 @@ class JepaWamConfig(PreTrainedConfig):
 
     # Training (paper appendix A.3). `dtype` sets lerobot-train's mixed precision; training and deployment run
     # under autocast to it on CUDA and on CPUs with native bf16/fp16 matmuls (AMX, AVX-512 BF16), where in bf16
-    # the frozen layers' weights are also stored in bf16 (`modeling_jepawam.hold_frozen_weights`); float32
+    # the frozen layers' weights are also stored in bf16 (`precision.hold_frozen_weights`); float32
     # turns all of it off.
     dtype: str = "bfloat16"
     # torch.compile the encoder, Qwen and the DiT (on their first call; training and deployment alike).
     compile_model: bool = False
     # For lerobot-eval and robots only: LoRA is merged into Qwen and, where the policy computes in bf16, every weight
     # matrix is held in bf16, the trained ones too (no fp32 masters): faster and smaller, same actions within bf16
-    # rounding. Such a policy neither trains nor saves (`modeling_jepawam.prepare_for_deployment`).
+    # rounding. Such a policy neither trains nor saves (`precision.prepare_for_deployment`).
     deploy_only: bool = False
     optimizer_lr: float = 2e-4
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
