@@ -105,9 +105,8 @@ def run(size: str, workdir: Path, steps: int, warmup: int, dtype: str) -> dict:
     else:
         qwen = write_tiny_qwen(root / "qwen", corpus=["put the black bowl on the plate"],  # as the quickstart's
                                hidden_size=128 if size == "quickstart" else 64, init_std=0.3)
-    cfg = make_policy_config("jepa_wam", qwen_model=str(qwen), vjepa_checkpoint=None, device="cpu",
+    cfg = make_policy_config("jepa_wam", qwen_model=str(qwen), vjepa_checkpoint=None, device="cpu", dtype=dtype,
                              **overrides)
-    cfg.dtype = dtype  # after the preset, whose float32 (quickstart) would otherwise replace a bfloat16 default
     meta = LeRobotDataset("local/train_step", root=data).meta
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=meta).train()

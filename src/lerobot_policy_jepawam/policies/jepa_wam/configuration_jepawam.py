@@ -5,6 +5,7 @@ preset or a field documents it: `--policy.preset=libero_release` is their H=20 o
 `--policy.preset=robotwin` the paper's RoboTwin 2.0 setting.
 """
 
+import functools
 from dataclasses import dataclass, field, fields
 
 from lerobot.configs.policies import PreTrainedConfig
@@ -17,7 +18,8 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot_policy_jepawam.compat import delta_queries
 from lerobot_policy_jepawam.models.vjepa import OFFICIAL_CHECKPOINTS, VJEPA_NUMERICS, VJEPA_PRESETS
 
-# A preset fills in the fields the user left at their defaults; values set on the command line win.
+# A preset fills in the fields the user did not give: a value given on the command line, in Python or in a saved
+# config.json wins, even one equal to the field's default (`given_fields`).
 PRESETS: dict[str, dict] = {
     "libero": {},
     # The authors' released LIBERO checkpoint predicts and executes 20 actions per chunk.
@@ -78,7 +80,24 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
 }
 
 
+def given_fields(cls: type) -> type:
+    """Have a dataclass record the fields each construction was given, by name or position, in `_given`: a field
+    still at its default cannot tell whether the caller set it. draccus builds a config from the flags given alone
+    (`--policy.*` on the command line, every key of a config.json in `from_pretrained`), so `_given` is what the
+    user wrote there."""
+    init, names = cls.__init__, [f.name for f in fields(cls) if f.init]
+
+    @functools.wraps(init)
+    def __init__(self, *args, **kwargs):
+        self._given = frozenset(names[: len(args)]) | kwargs.keys()
+        init(self, *args, **kwargs)
+
+    cls.__init__ = __init__
+    return cls
+
+
 @PreTrainedConfig.register_subclass("jepa_wam")
+@given_fields
 @dataclass
 class JepaWamConfig(PreTrainedConfig):
     preset: str | None = None
@@ -228,12 +247,9 @@ class JepaWamConfig(PreTrainedConfig):
             return
         if self.preset not in PRESETS:
             raise ValueError(f"unknown `preset` {self.preset!r}; choose one of {sorted(PRESETS)}")
-        defaults = {f.name: f for f in fields(self)}
         for name, value in PRESETS[self.preset].items():
-            f = defaults[name]
-            default = f.default_factory() if callable(f.default_factory) else f.default
-            if getattr(self, name) == default:
-                setattr(self, name, value)
+            if name not in self._given:
+                setattr(self, name, list(value) if isinstance(value, list) else value)
 
     @property
     def observation_delta_indices(self) -> list[int] | None:
