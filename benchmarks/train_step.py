@@ -88,9 +88,8 @@ def run(size: str, workdir: Path, steps: int, warmup: int, dtype: str) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
 
-    from lerobot_policy_jepawam.cli.cache import CachePlan, frame_batches
-    from lerobot_policy_jepawam.data.feature_cache import CONTENTS, build, describe
-    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import camera_frames
+    from lerobot_policy_jepawam.cli.cache import frame_batches
+    from lerobot_policy_jepawam.data.feature_cache import build
     from lerobot_policy_jepawam.testing.tiny import write_tiny_qwen
 
     image_size, batch_size, overrides = SIZES[size]
@@ -115,9 +114,9 @@ def run(size: str, workdir: Path, steps: int, warmup: int, dtype: str) -> dict:
     live = LeRobotDataset("local/train_step", root=data, delta_timestamps=resolve_delta_timestamps(cfg, meta),
                           return_uint8=True)
     # What `jepawam-cache` does, with the policy's own (random) encoder instead of a checkpoint's.
-    plan = CachePlan(policy.model.encoder, cameras, CONTENTS, lambda batch: camera_frames(cfg, batch))
+    plan = cfg.cache_plan(policy.model.encoder)
     start = time.perf_counter()
-    cache = build(root / "cache", describe(plan.encoder, cameras, cfg.future_offset, CONTENTS, meta), plan.encoder,
+    cache = build(root / "cache", plan.describe(meta), plan.encoder,
                   frame_batches(live, preprocessor, plan, batch_size, num_workers=0), shard_size=frames,
                   show_progress=False)
     build_s = time.perf_counter() - start

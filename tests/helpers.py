@@ -19,7 +19,7 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from lerobot_policy_jepawam.data import statistics as ds_stats
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.policies.pi05_jepa.configuration_pi05jepa import PI05JepaConfig
-from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import future_key
+from lerobot_policy_jepawam.policies.processor_steps import future_key
 
 CAMERAS = ["observation.images.front", "observation.images.wrist"]
 TASKS = ["pick up the red block", "push the block to the green target and then stop"]
@@ -114,13 +114,13 @@ def build_cache(cache_dir, policy, pre, meta, data, dtype="float16", shard_size=
     """The feature cache of `policy`'s encoder over the dataset at `data`, as `jepawam-cache` builds it."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_policy_jepawam.cli.cache import cache_plan, frame_batches
+    from lerobot_policy_jepawam.cli.cache import frame_batches
     from lerobot_policy_jepawam.data.feature_cache import build, describe
 
     config = policy.config
-    delta = {key: [0, config.future_offset / meta.fps] for key in config.camera_keys}
-    dataset = LeRobotDataset(TOY_REPO, root=data, delta_timestamps=delta, return_uint8=True)
-    frames = frames or frame_batches(dataset, pre, cache_plan(config), batch_size=4, num_workers=0)
+    plan = config.cache_plan()
+    dataset = LeRobotDataset(TOY_REPO, root=data, delta_timestamps=plan.delta_timestamps(meta), return_uint8=True)
+    frames = frames or frame_batches(dataset, pre, plan, batch_size=4, num_workers=0)
     description = describe(policy.model.encoder, config.camera_keys, config.future_offset, ("current", "target"),
                            meta)
     return build(cache_dir, description, policy.model.encoder, frames, shard_size=shard_size, dtype=dtype,

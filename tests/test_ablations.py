@@ -8,7 +8,6 @@ import pytest
 import torch
 from helpers import (
     BIN,
-    CAMERAS,
     TASKS,
     TOY_REPO,
     _policy_flags,
@@ -24,11 +23,12 @@ from lerobot.configs.policies import PreTrainedConfig
 from transformers.models.qwen2.modeling_qwen2 import Qwen2DecoderLayer
 
 import lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam as modeling
-from lerobot_policy_jepawam.cli.cache import cache_plan, frame_batches
-from lerobot_policy_jepawam.data.feature_cache import FeatureCache, build, describe
+from lerobot_policy_jepawam.cli.cache import frame_batches
+from lerobot_policy_jepawam.data.feature_cache import FeatureCache, build
 from lerobot_policy_jepawam.models.representation import encode_current, joint_target
 from lerobot_policy_jepawam.models.transition_head import IRepaHead, TransitionHead, spatial_normalise
 from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import JepaWamPolicy, camera_frames
+from lerobot_policy_jepawam.policies.processor_steps import split_future_frames
 
 SWITCHES = {
     "future": dict(transition_target="future"),
@@ -71,7 +71,7 @@ def test_ablated_targets_are_image_path_encodings(make_config, kind):
     policy = _policy(make_config, transition_target=kind)
     assert policy.config.observation_delta_indices == [0, 3]  # frame t+δ is still loaded
     model = policy.model
-    images, future = camera_frames(policy.config, make_batch())
+    images, future = camera_frames(policy.config, split_future_frames(make_batch(), policy.config.camera_keys))
     z_t, target = model.encode(images, future)
     expected = encode_current(model.encoder, future)
     if kind == "endpoint_diff":
@@ -83,7 +83,7 @@ def test_ablated_targets_are_image_path_encodings(make_config, kind):
 def test_vjepa_only_has_no_head_and_encodes_no_target(make_config, monkeypatch):
     config = make_config(transition_loss_weight=0.0)
     assert config.observation_delta_indices is None  # no future frame is decoded
-    assert cache_plan(config).contents == ("current",)  # `jepawam-cache` stores Z_t alone
+    assert config.cache_plan().contents == ("current",)  # `jepawam-cache` stores Z_t alone
     policy = _policy(make_config, transition_loss_weight=0.0)
     assert policy.model.transition_head is None
     monkeypatch.setattr(modeling, "transition_target", lambda *a, **k: pytest.fail("a target was encoded"))
@@ -194,13 +194,10 @@ def test_the_cache_holds_its_target_and_a_run_wanting_another_is_refused(backbon
     data = write_dataset(tmp_path / "data", episodes=2, length=10)
     config = dataset_config(backbones, transition_target="future")
     policy, pre, meta = dataset_policy(config, data)
-    plan = cache_plan(config)
-    dataset = LeRobotDataset(TOY_REPO, root=data, return_uint8=True,
-                             delta_timestamps={key: [0, config.future_offset / meta.fps] for key in CAMERAS})
-    build(tmp_path / "cache", describe(plan.encoder, plan.camera_keys, config.future_offset, plan.contents, meta,
-                                       transition_target=plan.transition_target),
-          plan.encoder, frame_batches(dataset, pre, plan, batch_size=4, num_workers=0), shard_size=8,
-          show_progress=False)
+    plan = config.cache_plan()
+    dataset = LeRobotDataset(TOY_REPO, root=data, return_uint8=True, delta_timestamps=plan.delta_timestamps(meta))
+    build(tmp_path / "cache", plan.describe(meta), plan.encoder,
+          frame_batches(dataset, pre, plan, batch_size=4, num_workers=0), shard_size=8, show_progress=False)
     cache = FeatureCache(tmp_path / "cache")
     assert cache.meta["transition_target"] == "future"
     live = pre(training_batch(config, meta, data, [0, 9, 13]))

@@ -20,8 +20,8 @@ from helpers import (
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 
-from lerobot_policy_jepawam.cli.cache import cache_plan, frame_batches
-from lerobot_policy_jepawam.data.feature_cache import FeatureCache, build, describe
+from lerobot_policy_jepawam.cli.cache import frame_batches
+from lerobot_policy_jepawam.data.feature_cache import FeatureCache, build
 from lerobot_policy_jepawam.models.representation import encode_current, joint_target
 from lerobot_policy_jepawam.policies.jepa_wam.camera_frames import camera_frames
 
@@ -109,9 +109,9 @@ def test_an_interrupted_build_resumes_without_redoing_finished_shards(backbones,
     policy, pre, meta = dataset_policy(dataset_config(backbones), data)
     build_cache(tmp_path / "whole", policy, pre, meta, data)
 
-    delta = {key: [0, policy.config.future_offset / meta.fps] for key in policy.config.camera_keys}
-    dataset = LeRobotDataset(TOY_REPO, root=data, delta_timestamps=delta, return_uint8=True)
-    frames = frame_batches(dataset, pre, cache_plan(policy.config), batch_size=4, num_workers=0)
+    plan = policy.config.cache_plan()
+    dataset = LeRobotDataset(TOY_REPO, root=data, delta_timestamps=plan.delta_timestamps(meta), return_uint8=True)
+    frames = frame_batches(dataset, pre, plan, batch_size=4, num_workers=0)
     calls = []
 
     def interrupted(lo, hi):
@@ -152,10 +152,9 @@ def test_pi05_jepa_reads_the_same_teacher_targets_from_the_cache(data, tmp_path)
                     vjepa_teacher_checkpoint=str(teacher), target_camera_keys=list(CAMERAS))
     live_cfg = jepa_config(**settings)
     pre, _ = make_pre_post_processors(live_cfg, dataset_stats=meta.stats)
-    plan = cache_plan(live_cfg)
-    delta = {key: [0, 3 / meta.fps] for key in meta.features if key.startswith("observation.")}
-    dataset = LeRobotDataset(TOY_REPO, root=data, delta_timestamps=delta)
-    build(tmp_path / "cache", describe(plan.encoder, plan.camera_keys, 3, plan.contents, meta), plan.encoder,
+    plan = live_cfg.cache_plan()
+    dataset = LeRobotDataset(TOY_REPO, root=data, delta_timestamps=plan.delta_timestamps(meta))
+    build(tmp_path / "cache", plan.describe(meta), plan.encoder,
           frame_batches(dataset, pre, plan, batch_size=4, num_workers=0), shard_size=8, show_progress=False)
 
     live_batch = pre(torch.utils.data.default_collate([dataset[i] for i in (0, 9, 15)]))

@@ -41,10 +41,10 @@ from lerobot_policy_jepawam.policies.pi05_jepa.modeling_pi05jepa import (
     SpatialTargetHead,
 )
 from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import (
-    future_key,
     make_pi05_jepa_pre_post_processors,
     write_pi05_jepa_processors,
 )
+from lerobot_policy_jepawam.policies.processor_steps import future_key
 from lerobot_policy_jepawam.testing.tiny import tiny_pi05, write_tiny_paligemma_tokenizer, write_tiny_vjepa
 
 
@@ -330,6 +330,26 @@ def test_processor_hands_pi05_frame_t_and_keeps_t_plus_delta_aside(tmp_path):
     assert torch.equal(out[future_key(CAMERAS[0])], sample[CAMERAS[0]][:, 1])
     assert future_key(CAMERAS[1]) not in out  # only the target camera (the first, by default)
     assert future_key(CAMERAS[0]) not in frame_t  # at deployment there is no t+δ frame
+
+
+def test_a_processor_saved_under_the_split_steps_0_1_name_still_splits(tmp_path):
+    from lerobot.lerobot_types import TransitionKey
+    from lerobot.processor import PolicyProcessorPipeline
+
+    from lerobot_policy_jepawam.policies.processor_steps import SplitFutureFramesStep
+
+    tokenizer = write_tiny_paligemma_tokenizer(tmp_path / "tokenizer", corpus=["pick up the block"])
+    pre, _ = make_pi05_jepa_pre_post_processors(jepa_config(tokenizer_name=str(tokenizer), tokenizer_max_length=64))
+    pre.save_pretrained(tmp_path / "saved")
+    saved = tmp_path / "saved" / "policy_preprocessor.json"
+    text = saved.read_text()
+    assert '"jepawam_split_future_frames"' in text
+    saved.write_text(text.replace('"jepawam_split_future_frames"', '"pi05_jepa_split_future_frame"'))
+    reloaded = PolicyProcessorPipeline.from_pretrained(tmp_path / "saved", "policy_preprocessor.json")
+    [split] = [step for step in reloaded.steps if isinstance(step, SplitFutureFramesStep)]
+    sample = _two_frame_sample()
+    out = split({TransitionKey.OBSERVATION: {k: v for k, v in sample.items() if k.startswith("observation")}})
+    assert torch.equal(out[TransitionKey.OBSERVATION][future_key(CAMERAS[0])], sample[CAMERAS[0]][:, 1])
 
 
 def _two_frame_sample(seed: int = 0) -> dict:

@@ -8,6 +8,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot_policy_jepawam.models.predictor import build_prompt
 from lerobot_policy_jepawam.models.transition_head import patch_cosine_distance
 from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import JepaWamPolicy, camera_frames
+from lerobot_policy_jepawam.policies.processor_steps import split_future_frames
 
 
 def _policy(make_config, seed=0, **overrides) -> JepaWamPolicy:
@@ -55,7 +56,7 @@ def test_transition_gradient_reaches_predictor_not_encoder(make_config):
     policy.train()
     model = policy.model
     batch = make_batch()
-    z_t, target = model.encode(*camera_frames(policy.config, batch))
+    z_t, target = model.encode(*camera_frames(policy.config, split_future_frames(batch, policy.config.camera_keys)))
     q_wm, *_ = model.condition(z_t, batch["task"])
     patch_cosine_distance(model.transition_head(q_wm), target).backward()
     lora = [p for n, p in model.predictor.llm.named_parameters() if "lora_B" in n]

@@ -16,11 +16,11 @@ import warnings
 # LeRobot's own CLIs PEFT is imported before this plugin; this quiets the notice in the package's own CLIs.
 warnings.filterwarnings("ignore", message=r"Support for Transformers < 5\.6", category=FutureWarning)
 
-from lerobot_policy_jepawam.compat import libero_offline
+# step_names registers the processor-step names that 0.1.0 saved.
+from lerobot_policy_jepawam.compat import libero_offline, step_names  # noqa: F401
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
-from lerobot_policy_jepawam.policies.jepa_wam.processor_jepawam import ClampStateStep
 from lerobot_policy_jepawam.policies.pi05_jepa.configuration_pi05jepa import PI05JepaConfig
-from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import Pi05JepaSplitFutureFrameStep
+from lerobot_policy_jepawam.policies.processor_steps import ClampStateStep, SplitFutureFramesStep
 from lerobot_policy_jepawam.release.processor import ReleaseGripperStep
 from lerobot_policy_jepawam.sim.config import JepaWamFetchEnvConfig
 from lerobot_policy_jepawam.sim.metaworld import JepaWamMetaworldEnvConfig
@@ -28,4 +28,4 @@ from lerobot_policy_jepawam.sim.metaworld import JepaWamMetaworldEnvConfig
 libero_offline.install()
 
 __all__ = ["ClampStateStep", "JepaWamConfig", "JepaWamFetchEnvConfig", "JepaWamMetaworldEnvConfig", "PI05JepaConfig",
-           "Pi05JepaSplitFutureFrameStep", "ReleaseGripperStep"]
+           "ReleaseGripperStep", "SplitFutureFramesStep"]

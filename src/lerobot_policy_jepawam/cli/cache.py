@@ -7,7 +7,6 @@ The frames come through LeRobot's loader and delta-timestamp clamp and the polic
 encoder is the exact one the policy trains with, so the cached features are the ones training would compute.
 """
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -16,73 +15,18 @@ import torch
 from lerobot.configs import parser
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.policies import PreTrainedConfig
-from torch import Tensor
 
 from lerobot_policy_jepawam.cli.common import parse
-from lerobot_policy_jepawam.data.feature_cache import CONTENTS, build, describe
-from lerobot_policy_jepawam.models.vjepa import VJEPAEncoder, build_encoder, load_pretrained
-from lerobot_policy_jepawam.policies.jepa_wam.camera_frames import camera_frames
+from lerobot_policy_jepawam.data.feature_cache import CachePlan, build
+from lerobot_policy_jepawam.policies.processor_steps import future_key
 
 # Named, not written inline: draccus takes `--help` text from a field's comment only where its annotation has no quotes.
 FeatureDtype = Literal["float16", "bfloat16"]  # feature_cache.DTYPES
 
-@dataclass
-class CachePlan:
-    """What to cache for one policy type, and where its preprocessed batch keeps the frames."""
-
-    encoder: VJEPAEncoder
-    camera_keys: list[str]
-    contents: tuple[str, ...]
-    frames: Callable[[dict], tuple[Tensor, Tensor | None]]
-    transition_target: str = "joint"
-
-
-def cache_plan(policy_cfg) -> CachePlan:
-    if policy_cfg.type == "pi05_jepa":  # only the ViT-g target; pi05 encodes its own images
-        from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import future_key
-
-        cameras = policy_cfg.target_cameras
-        if not policy_cfg.vjepa_teacher_checkpoint:
-            raise ValueError("`--policy.vjepa_teacher_checkpoint` is unset: a random teacher is drawn anew by every "
-                             "policy, so targets cached from one could never be used")
-        encoder = build_encoder(policy_cfg.vjepa_teacher_preset)
-        load_pretrained(encoder, policy_cfg.vjepa_teacher_checkpoint, policy_cfg.vjepa_allow_pickle,
-                        setting="vjepa_teacher_checkpoint")
-        return CachePlan(encoder, cameras, ("target",), lambda batch: (
-            torch.stack([batch[c] for c in cameras], 1), torch.stack([batch[future_key(c)] for c in cameras], 1)))
-
-    contents = CONTENTS if policy_cfg.transition_loss_weight > 0 else ("current",)
-    return CachePlan(policy_encoder(policy_cfg), list(policy_cfg.camera_keys), contents,
-                 lambda batch: camera_frames(policy_cfg, batch), policy_cfg.transition_target)
-
-
-def policy_encoder(policy_cfg) -> VJEPAEncoder:
-    """The exact frozen encoder the policy trains with: from its checkpoint, or its configured V-JEPA file."""
-    encoder = build_encoder(policy_cfg.vjepa_preset, policy_cfg.vjepa_numerics)
-    if policy_cfg.pretrained_path:
-        from safetensors import safe_open
-
-        path = Path(policy_cfg.pretrained_path)
-        if path.is_dir():
-            model_file = path / "model.safetensors"
-        else:
-            from huggingface_hub import hf_hub_download
-
-            model_file = hf_hub_download(str(policy_cfg.pretrained_path), "model.safetensors")
-        prefix = "model.encoder."
-        with safe_open(str(model_file), framework="pt") as f:
-            state = {k[len(prefix):]: f.get_tensor(k) for k in f.keys() if k.startswith(prefix)}
-        encoder.load_state_dict(state, strict=True)
-    elif policy_cfg.vjepa_checkpoint:
-        load_pretrained(encoder, policy_cfg.vjepa_checkpoint, policy_cfg.vjepa_allow_pickle)
-    else:
-        raise ValueError("`--policy.vjepa_checkpoint` is unset: a random encoder is drawn anew by every policy, so "
-                         "features cached from one could never be used. Pass the V-JEPA checkpoint or `--policy.path`.")
-    return encoder
-
 
 def frame_batches(dataset, preprocessor, plan: CachePlan, batch_size: int, num_workers: int):
-    """frames(lo, hi) for `build`: LeRobot's loader and clamp, then the policy's own preprocessor."""
+    """frames(lo, hi) for `build`: LeRobot's loader and clamp, then the policy's own preprocessor, which splits
+    frames t and t+δ (`processor_steps.SplitFutureFramesStep`)."""
     from torch.utils.data import DataLoader, Subset
 
     def frames(lo: int, hi: int):
@@ -92,7 +36,10 @@ def frame_batches(dataset, preprocessor, plan: CachePlan, batch_size: int, num_w
                 if batch[key].dtype == torch.uint8:  # as lerobot-train converts them
                     batch[key] = batch[key].to(torch.float32) / 255.0
             index = batch["index"].clone()
-            current, future = plan.frames(preprocessor(batch))
+            batch = preprocessor(batch)
+            current = torch.stack([batch[camera] for camera in plan.camera_keys], 1)
+            future = (torch.stack([batch[future_key(camera)] for camera in plan.camera_keys], 1)
+                      if "target" in plan.contents else None)
             yield index, current, future
 
     return frames
@@ -142,19 +89,17 @@ def cache(cfg: CacheConfig) -> None:
         policy_cfg.output_features = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
         policy_cfg.input_features = {k: f for k, f in features.items() if k not in policy_cfg.output_features}
     policy_cfg.validate_features()
-    # Every observation key gets frames t and t+δ, as training without a cache loads them.
-    delta = {key: [0, policy_cfg.future_offset / meta.fps] for key in meta.features if key.startswith("observation.")}
+    plan = policy_cfg.cache_plan()
     dataset = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision,
-                             delta_timestamps=delta, video_backend=cfg.dataset.video_backend, return_uint8=True)
+                             delta_timestamps=plan.delta_timestamps(meta), video_backend=cfg.dataset.video_backend,
+                             return_uint8=True)
     device = policy_cfg.device = cfg.device or policy_cfg.device or "cpu"
     preprocessor, _ = make_pre_post_processors(
         policy_cfg, pretrained_path=policy_cfg.pretrained_path, dataset_stats=meta.stats,
         preprocessor_overrides={"device_processor": {"device": device}})
-    plan = cache_plan(policy_cfg)
-    description = describe(plan.encoder, plan.camera_keys, policy_cfg.future_offset, plan.contents, meta,
-                           transition_target=plan.transition_target)
     frames = frame_batches(dataset, preprocessor, plan, cfg.batch_size, cfg.num_workers)
-    build(cfg.cache_dir, description, plan.encoder, frames, shard_size=cfg.shard_size, dtype=cfg.dtype, device=device)
+    build(cfg.cache_dir, plan.describe(meta), plan.encoder, frames, shard_size=cfg.shard_size, dtype=cfg.dtype,
+          device=device)
     print(f"feature cache ready: {cfg.cache_dir}; train with --policy.feature_cache={cfg.cache_dir}")
 
 

@@ -12,15 +12,16 @@ reads them back by the dataset's global frame `index` when `--policy.feature_cac
 
 Shards are written to a temporary name, renamed when complete and then recorded in meta.json, so an
 interrupted run resumes by skipping the recorded shards. A reader checks every shard's size when it opens the
-cache and a shard's sha256 when it first maps it, so a truncated or altered shard is refused by name (cli/cache.py
-builds a cache, policies/common.py reads it). Image augmentation (`--dataset.image_transforms.enable=true`) is not
-reflected in cached features.
+cache and a shard's sha256 when it first maps it, so a truncated or altered shard is refused by name. What a policy
+caches is its config's `cache_plan()`; cli/cache.py builds a cache, policies/common.py reads it. Image augmentation
+(`--dataset.image_transforms.enable=true`) is not reflected in cached features.
 """
 
 import hashlib
 import json
 import logging
 import shutil
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -72,6 +73,27 @@ def describe(encoder: VJEPAEncoder, camera_keys: list[str], future_offset: int, 
         description["dataset"] = {"repo_id": dataset_meta.repo_id, "total_frames": dataset_meta.total_frames,
                                   "fps": dataset_meta.fps}
     return description
+
+
+@dataclass
+class CachePlan:
+    """What one policy caches (`cache_plan()` of its config): the frozen encoder it trains with, its cameras in order,
+    which features, and δ."""
+
+    encoder: VJEPAEncoder
+    camera_keys: list[str]
+    contents: tuple[str, ...]
+    future_offset: int
+    transition_target: str = "joint"
+
+    def delta_timestamps(self, dataset_meta) -> dict[str, list[float]]:
+        """Frames t and t+δ of every observation key, as training without a cache loads them."""
+        return {key: [0, self.future_offset / dataset_meta.fps] for key in dataset_meta.features
+                if key.startswith("observation.")}
+
+    def describe(self, dataset_meta=None) -> dict:
+        return describe(self.encoder, self.camera_keys, self.future_offset, self.contents, dataset_meta,
+                        transition_target=self.transition_target)
 
 
 class FeatureCache:
@@ -146,6 +168,65 @@ def _write_meta(meta_file: Path, meta: dict) -> None:
     write_atomically(meta_file, lambda tmp: tmp.write_text(json.dumps(meta, indent=2)))
 
 
+def _start(directory: Path, meta: dict) -> dict[str, dict]:
+    """Create or reopen the cache at `directory` for `meta` -> the shards already written. A cache made with other
+    settings is refused; a shard being written when a run was killed is deleted."""
+    meta_file = directory / "meta.json"
+    records = {}
+    if meta_file.is_file():
+        existing = json.loads(meta_file.read_text())
+        diffs = _differences(existing, meta)
+        if diffs:
+            raise ValueError(f"{directory} holds a cache made with other settings ({diffs}): pass another "
+                             "--cache_dir or delete it")
+        records = existing.get("shards", {})
+    directory.mkdir(parents=True, exist_ok=True)
+    for content in meta["contents"]:
+        (directory / content).mkdir(exist_ok=True)
+    for stale in directory.glob(f"*/*{TEMPORARY}.npy"):
+        stale.unlink()
+    _write_meta(meta_file, meta | {"shards": records})
+    return records
+
+
+def _check_space(directory: Path, description: dict, encoder: VJEPAEncoder) -> None:
+    total = description["dataset"]["total_frames"]
+    tokens = len(description["camera_keys"]) * encoder.spec.num_patches * encoder.embed_dim
+    bytes_needed = total * tokens * 2 * len(description["contents"])
+    free = shutil.disk_usage(directory).free
+    if bytes_needed > free:
+        raise OSError(f"the cache needs {bytes_needed / 2**30:.1f} GiB and {directory} has {free / 2**30:.1f} GiB "
+                      "free: choose another --cache_dir")
+    logger.info("Feature cache: %d frames, %.2f MiB per frame, %.1f GiB in all", total,
+                bytes_needed / total / 2**20, bytes_needed / 2**30)
+
+
+def _encode_shard(encoder: VJEPAEncoder, description: dict, batches, lo: int, hi: int, dtype: str, device: str,
+                  bar) -> dict[str, np.ndarray]:
+    """Every content of frames lo..hi-1 from `batches`, as the shard's arrays."""
+    torch_dtype, np_dtype = DTYPES[dtype]
+    # A bf16 policy's own encoder holds its weights in bf16 (`hold_frozen_weights`): run it as training does.
+    held = any(p.dtype == torch.bfloat16 for p in encoder.parameters())
+    autocast = torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=held)
+    views, patches = len(description["camera_keys"]), encoder.spec.num_patches
+    out = {c: np.empty((hi - lo, views, patches, encoder.embed_dim), dtype=np_dtype) for c in description["contents"]}
+    for index, current, future in batches:
+        rows = (index - lo).numpy()
+        current = current.to(device)
+        features = {}
+        with autocast:
+            if "current" in out:
+                features["current"] = encode_current(encoder, current)
+            if "target" in out:
+                features["target"] = encode_target(encoder, description["transition_target"], current,
+                                                   future.to(device), features.get("current"))
+        for content, value in features.items():
+            value = value.reshape(len(rows), views, patches, -1).to("cpu", torch_dtype)
+            out[content][rows] = value.view(torch.int16).numpy() if dtype == "bfloat16" else value.numpy()
+        bar.update(len(rows))
+    return out
+
+
 @torch.no_grad()
 def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frames, *, shard_size: int = 1024,
           dtype: str = "float16", device: str = "cpu", show_progress: bool = True) -> Path:
@@ -157,64 +238,22 @@ def build(directory: str | Path, description: dict, encoder: VJEPAEncoder, frame
 
     directory = Path(directory)
     meta = {**description, "shard_size": shard_size, "dtype": dtype}
-    meta_file = directory / "meta.json"
-    records = {}
-    if meta_file.is_file():
-        existing = json.loads(meta_file.read_text())
-        diffs = _differences(existing, meta)
-        if diffs:
-            raise ValueError(f"{directory} holds a cache made with other settings ({diffs}): pass another "
-                             "--cache_dir or delete it")
-        records = existing.get("shards", {})
-    directory.mkdir(parents=True, exist_ok=True)
-    for content in description["contents"]:
-        (directory / content).mkdir(exist_ok=True)
-    for stale in directory.glob(f"*/*{TEMPORARY}.npy"):  # a shard being written when a run was killed
-        stale.unlink()
+    records = _start(directory, meta)
     meta["shards"] = records
-    _write_meta(meta_file, meta)
+    _check_space(directory, description, encoder)
 
-    total = description["dataset"]["total_frames"]
-    tokens = len(description["camera_keys"]) * encoder.spec.num_patches * encoder.embed_dim
-    bytes_needed = total * tokens * 2 * len(description["contents"])
-    free = shutil.disk_usage(directory).free
-    if bytes_needed > free:
-        raise OSError(f"the cache needs {bytes_needed / 2**30:.1f} GiB and {directory} has {free / 2**30:.1f} GiB "
-                      "free: choose another --cache_dir")
-    logger.info("Feature cache: %d frames, %.2f MiB per frame, %.1f GiB in all", total,
-                bytes_needed / total / 2**20, bytes_needed / 2**30)
-
-    torch_dtype, np_dtype = DTYPES[dtype]
     encoder = encoder.to(device).eval()
-    # A bf16 policy's own encoder holds its weights in bf16 (`hold_frozen_weights`): run it as training does.
-    held = any(p.dtype == torch.bfloat16 for p in encoder.parameters())
-    autocast = torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=held)
+    total = description["dataset"]["total_frames"]
     ranges = [(lo, min(lo + shard_size, total)) for lo in range(0, total, shard_size)]
     todo = [(i, r) for i, r in enumerate(ranges)
             if not all(_shard_name(c, i) in records for c in description["contents"])]
     done = total - sum(hi - lo for _, (lo, hi) in todo)
-    views, patches = len(description["camera_keys"]), encoder.spec.num_patches
     with tqdm(total=total, initial=done, unit="frame", disable=not show_progress, desc="V-JEPA features") as bar:
         for shard, (lo, hi) in todo:
-            out = {c: np.empty((hi - lo, views, patches, encoder.embed_dim), dtype=np_dtype)
-                   for c in description["contents"]}
-            for index, current, future in frames(lo, hi):
-                rows = (index - lo).numpy()
-                current = current.to(device)
-                features = {}
-                with autocast:
-                    if "current" in out:
-                        features["current"] = encode_current(encoder, current)
-                    if "target" in out:
-                        features["target"] = encode_target(encoder, description["transition_target"], current,
-                                                           future.to(device), features.get("current"))
-                for content, value in features.items():
-                    value = value.reshape(len(rows), views, patches, -1).to("cpu", torch_dtype)
-                    out[content][rows] = value.view(torch.int16).numpy() if dtype == "bfloat16" else value.numpy()
-                bar.update(len(rows))
-            for content, array in out.items():
+            for content, array in _encode_shard(encoder, description, frames(lo, hi), lo, hi, dtype, device,
+                                                bar).items():
                 name = _shard_name(content, shard)
                 write_atomically(directory / name, partial(np.save, arr=array))
                 records[name] = {"bytes": (directory / name).stat().st_size, "sha256": _sha256(directory / name)}
-            _write_meta(meta_file, meta)
+            _write_meta(directory / "meta.json", meta)
     return directory

@@ -68,3 +68,23 @@ def read_safetensors(model_file: str | Path, read: Callable[[str], object]):
         raise ValueError(f"{model_file} is damaged or incomplete ({err}): it is not a whole safetensors file, e.g. "
                          "from a run killed while saving it or a broken copy. Load the previous checkpoint "
                          "(`checkpoints/last` points at the last complete one) or copy/download it again.") from err
+
+
+def read_checkpoint_part(checkpoint: str | Path, prefix: str) -> dict:
+    """The tensors under `prefix` (prefix removed) of a policy checkpoint's model.safetensors: a local directory or a
+    hub repository."""
+    from safetensors import safe_open
+
+    path = Path(checkpoint)
+    if path.is_dir():
+        model_file = path / WEIGHTS
+    else:
+        from huggingface_hub import hf_hub_download
+
+        model_file = hf_hub_download(str(checkpoint), WEIGHTS)
+
+    def read(name: str) -> dict:
+        with safe_open(name, framework="pt") as f:
+            return {k[len(prefix):]: f.get_tensor(k) for k in f.keys() if k.startswith(prefix)}
+
+    return read_safetensors(model_file, read)

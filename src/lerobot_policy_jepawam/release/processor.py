@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from lerobot.processor import ActionProcessorStep, ComplementaryDataProcessorStep, ProcessorStepRegistry
 
-from lerobot_policy_jepawam.policies.jepa_wam.processor_jepawam import KeepsFeatures
+from lerobot_policy_jepawam.policies.processor_steps import KeepsFeatures
 
 logger = logging.getLogger(__name__)
 

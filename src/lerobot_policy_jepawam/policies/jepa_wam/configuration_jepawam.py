@@ -7,6 +7,7 @@ preset or a field documents it: `--policy.preset=libero_release` is their H=20 o
 
 import functools
 from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
@@ -17,6 +18,10 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_jepawam.compat import delta_queries
 from lerobot_policy_jepawam.models.vjepa import OFFICIAL_CHECKPOINTS, VJEPA_NUMERICS, VJEPA_PRESETS
+
+if TYPE_CHECKING:
+    from lerobot_policy_jepawam.data.feature_cache import CachePlan
+    from lerobot_policy_jepawam.models.vjepa import VJEPAEncoder
 
 # A preset fills in the fields the user did not give: a value given on the command line, in Python or in a saved
 # config.json wins, even one equal to the field's default (`given_fields`).
@@ -71,6 +76,9 @@ PRESETS: dict[str, dict] = {
         "scheduler_decay_lr": 5e-5,
     },
 }
+
+# Where a checkpoint's model.safetensors holds the frozen V-JEPA (`JepaWamPolicy.model.encoder`).
+CHECKPOINT_ENCODER = "model.encoder."
 
 # The paper's design ablations, each a field's choices; the first is JEPA-WAM's.
 ABLATIONS: dict[str, tuple[str, ...]] = {
@@ -189,6 +197,10 @@ class JepaWamConfig(PreTrainedConfig):
     # A `jepawam-cache` directory of Z_t and targets for the training dataset; unset encodes on the fly.
     # Training only: deployment always encodes the live camera frames.
     feature_cache: str | None = None
+    # A JSON-lines file lerobot-train appends each optimizer step's losses to (rank 0's batch), a line a step:
+    # {"step": N, "loss": ..., and each term `forward` logs}; unset writes nothing. Saved with the config, so a
+    # resumed run appends to it: a step written twice counts by its last line.
+    loss_log: str | None = None
 
     # Real-time chunking as pi05's `rtc_config` (`realtime_chunking.py`); lerobot-rollout sets it from --inference.rtc.*
     rtc_config: RTCConfig | None = None
@@ -266,6 +278,28 @@ class JepaWamConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
+
+    def cache_plan(self, encoder: "VJEPAEncoder | None" = None) -> "CachePlan":
+        """What `jepawam-cache` stores for this policy: Z_t and, where the transition loss is on, its target, of
+        `camera_keys` by the exact frozen encoder it trains with: a built policy's own (`encoder`), else a
+        checkpoint's (`pretrained_path`) or `vjepa_checkpoint`'s weights."""
+        from lerobot_policy_jepawam.data.feature_cache import CONTENTS, CachePlan
+        from lerobot_policy_jepawam.data.files import read_checkpoint_part
+        from lerobot_policy_jepawam.models.vjepa import build_encoder, load_pretrained
+
+        contents = CONTENTS if self.transition_loss_weight > 0 else ("current",)
+        if encoder is not None:
+            return CachePlan(encoder, list(self.camera_keys), contents, self.future_offset, self.transition_target)
+        encoder = build_encoder(self.vjepa_preset, self.vjepa_numerics)
+        if self.pretrained_path:
+            encoder.load_state_dict(read_checkpoint_part(self.pretrained_path, CHECKPOINT_ENCODER), strict=True)
+        elif self.vjepa_checkpoint:
+            load_pretrained(encoder, self.vjepa_checkpoint, self.vjepa_allow_pickle)
+        else:
+            raise ValueError("`--policy.vjepa_checkpoint` is unset: a random encoder is drawn anew by every policy, so "
+                             "features cached from one could never be used. Pass the V-JEPA checkpoint or "
+                             "`--policy.path`.")
+        return CachePlan(encoder, list(self.camera_keys), contents, self.future_offset, self.transition_target)
 
     @property
     def image_size(self) -> int:

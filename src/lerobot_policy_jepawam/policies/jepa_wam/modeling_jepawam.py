@@ -45,6 +45,7 @@ from lerobot_policy_jepawam.policies.jepa_wam.precision import (
     prepare_for_deployment,
 )
 from lerobot_policy_jepawam.policies.jepa_wam.realtime_chunking import RealTimeChunking, RTCArguments
+from lerobot_policy_jepawam.policies.processor_steps import split_future_frames
 
 logger = logging.getLogger(__name__)
 
@@ -156,7 +157,6 @@ class JepaWamPolicy(JepaPolicyMixin, PeftFineTuning, RealTimeChunking, PreTraine
 
     def _state(self, batch: dict[str, Tensor]) -> Tensor:
         state = batch[OBS_STATE]
-        state = state[:, 0] if state.ndim == 3 else state
         if state.shape[-1] != self.config.state_dim:
             raise ValueError(f"`{OBS_STATE}` has {state.shape[-1]} dims, the policy was built for "
                              f"{self.config.state_dim}")
@@ -191,6 +191,9 @@ class JepaWamPolicy(JepaPolicyMixin, PeftFineTuning, RealTimeChunking, PreTraine
 
     def _forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         with_target = self.config.transition_loss_weight > 0
+        # A batch straight from the dataset, not through the preprocessor (whose first step this is; processors
+        # saved by 0.1.0 lack it), still holds frames t and t+δ on one axis.
+        batch = split_future_frames(batch, list(self.config.camera_keys))
         if self.config.feature_cache:
             features = self.cached_features(batch, CONTENTS if with_target else ("current",),
                                             lambda: self.model.encoder, self.config.camera_keys,
@@ -199,9 +202,8 @@ class JepaWamPolicy(JepaPolicyMixin, PeftFineTuning, RealTimeChunking, PreTraine
         else:
             images, future = camera_frames(self.config, batch)
             if with_target and future is None:
-                raise ValueError(f"training with `transition_loss_weight` > 0 needs each camera as (B, 2, 3, H, W): "
-                                 f"frames t and t+δ from `observation_delta_indices` = "
-                                 f"[0, {self.config.future_offset}]")
+                raise ValueError(f"training with `transition_loss_weight` > 0 needs frames t and t+δ of each camera "
+                                 f"(B, 2, 3, H, W) from `observation_delta_indices` = [0, {self.config.future_offset}]")
             z_t, target = self.model.encode(images, future if with_target else None)
         actions = batch[ACTION]
         if actions.shape[-1] != self.config.action_dim:
@@ -213,7 +215,7 @@ class JepaWamPolicy(JepaPolicyMixin, PeftFineTuning, RealTimeChunking, PreTraine
         losses = {name: value.detach() for name, value in losses.items()}
         # Same keys on every step and rank (LeRobot reduces them across processes).
         logs = {name: losses[name].item() if name in losses else 0.0 for name in ("action_loss", "transition_loss")}
-        return loss, logs
+        return self.logged(loss, logs)
 
     # --- deployment -----------------------------------------------------------------------------
 

@@ -7,6 +7,7 @@ meaning, so `--policy.pretrained_path=lerobot/pi05_base` fills every pi05 weight
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from draccus.parsers.encoding import encode, encode_choice, encode_dataclass
 from draccus.utils import is_choice_type
@@ -15,6 +16,9 @@ from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
 from lerobot_policy_jepawam.compat import delta_queries
 from lerobot_policy_jepawam.models.vjepa import VJEPA_PRESETS
+
+if TYPE_CHECKING:
+    from lerobot_policy_jepawam.data.feature_cache import CachePlan
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 
@@ -81,6 +85,20 @@ class PI05JepaConfig(PI05Config):
     @property
     def future_grid(self) -> int:
         return math.isqrt(self.num_future_tokens)
+
+    def cache_plan(self) -> "CachePlan":
+        """What `jepawam-cache` stores for this policy: the ViT-g target of `target_cameras` alone (pi05 encodes its
+        own images)."""
+        from lerobot_policy_jepawam.data.feature_cache import CachePlan
+        from lerobot_policy_jepawam.models.vjepa import build_encoder, load_pretrained
+
+        if not self.vjepa_teacher_checkpoint:
+            raise ValueError("`--policy.vjepa_teacher_checkpoint` is unset: a random teacher is drawn anew by every "
+                             "policy, so targets cached from one could never be used")
+        encoder = build_encoder(self.vjepa_teacher_preset)
+        load_pretrained(encoder, self.vjepa_teacher_checkpoint, self.vjepa_allow_pickle,
+                        setting="vjepa_teacher_checkpoint")
+        return CachePlan(encoder, self.target_cameras, ("target",), self.future_offset)
 
     @property
     def observation_delta_indices(self) -> list[int] | None:

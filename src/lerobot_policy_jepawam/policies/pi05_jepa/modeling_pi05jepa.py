@@ -32,7 +32,7 @@ from lerobot_policy_jepawam.models.transition_head import patch_cosine_distance
 from lerobot_policy_jepawam.models.vjepa import MLP, VJEPA_PRESETS, VJEPAEncoder, build_encoder, load_pretrained
 from lerobot_policy_jepawam.policies.common import JepaPolicyMixin
 from lerobot_policy_jepawam.policies.pi05_jepa.configuration_pi05jepa import PI05JepaConfig
-from lerobot_policy_jepawam.policies.pi05_jepa.processor_pi05jepa import future_key
+from lerobot_policy_jepawam.policies.processor_steps import future_key
 
 logger = logging.getLogger(__name__)
 
