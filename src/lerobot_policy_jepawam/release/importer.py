@@ -125,15 +125,31 @@ def run_settings(run_config: dict) -> dict:
 def release_settings(groups: dict[str, dict[str, Tensor]], run_config: dict, qwen_config,
                      constants: dict | None = None) -> dict:
     """JepaWamConfig fields of the release: sizes from the tensors, the rest from the run's `config.json`."""
-    vision, llm, head = groups["vision_backbone"], groups["llm_backbone"], groups["action_head"]
-    cosine, layer = groups["visual_token_cosine_head"], _LLM + "model.layers.0."
+    constants = RELEASE_CONSTANTS | (constants or {})
+    settings = _run_fields(run_config)
+    return (settings | _encoder_fields(groups) | _qwen_fields(groups["llm_backbone"], qwen_config)
+            | _head_fields(groups, constants, settings["chunk_size"]))
+
+
+def _encoder_fields(groups: dict[str, dict[str, Tensor]]) -> dict:
+    """The V-JEPA preset whose sizes are the release encoder's."""
+    vision = groups["vision_backbone"]
     d_vis, _, tubelet, patch, _ = vision["featurizer.patch_embed.proj.weight"].shape
     found = dict(embed_dim=d_vis, depth=_count(vision, "featurizer.blocks."), patch_size=patch, tubelet_size=tubelet,
                  mlp_hidden_dim=vision["featurizer.blocks.0.mlp.fc1.weight"].shape[0])
     presets = [name for name, s in VJEPA_PRESETS.items() if all(getattr(s, k) == v for k, v in found.items())]
     if not presets:
         raise ValueError(f"the release's V-JEPA encoder {found} matches no `vjepa_preset` of {sorted(VJEPA_PRESETS)}")
+    cosine = groups["visual_token_cosine_head"]
+    if cosine["fc2.weight"].shape[0] != d_vis:
+        raise ValueError(f"the release's visual-token head predicts {cosine['fc2.weight'].shape[0]}-D targets, not "
+                         f"V-JEPA's {d_vis}-D: its projector-target variant is not supported")
+    return dict(vjepa_preset=presets[0], transition_hidden_dim=cosine["fc1.weight"].shape[0])
 
+
+def _qwen_fields(llm: dict[str, Tensor], qwen_config) -> dict:
+    """The LoRA rank and vocabulary of the release's Qwen, which must be `qwen_config`'s model under LoRA."""
+    layer = _LLM + "model.layers.0."
     vocab, d_llm = llm[_LLM + "model.embed_tokens.weight"].shape
     expected = dict(hidden_size=d_llm, num_hidden_layers=_count(llm, _LLM + "model.layers."),
                     intermediate_size=llm[layer + "mlp.gate_proj.base_layer.weight"].shape[0])
@@ -146,7 +162,11 @@ def release_settings(groups: dict[str, dict[str, Tensor]], run_config: dict, qwe
     if not any(".lora_A." in k for k in llm):
         raise ValueError("the release's `llm_backbone` has no LoRA tensors (`lora_A`/`lora_B`): merged checkpoints "
                          "are not supported, since LoRA must stay trainable")
+    return dict(vocab_size=vocab, lora_rank=llm[layer + "self_attn.q_proj.lora_A.default.weight"].shape[0])
 
+
+def _run_fields(run_config: dict) -> dict:
+    """The fields `RUN_SETTINGS` takes from the run's `vla` settings, each as its field's type."""
     vla = run_settings(run_config)
     if vla["lora_target_modules"] != "all-linear" or not vla["fm_add_pos_embed"]:
         raise ValueError("the release was trained with LoRA targets other than 'all-linear' or without the DiT's "
@@ -158,22 +178,21 @@ def release_settings(groups: dict[str, dict[str, Tensor]], run_config: dict, qwe
             settings[field] = kind(vla[key])
         except (TypeError, ValueError) as err:
             raise ValueError(f"the run's config.json has vla.{key} = {vla[key]!r}, not a {kind.__name__}") from err
+    return settings
 
-    constants = RELEASE_CONSTANTS | (constants or {})
+
+def _head_fields(groups: dict[str, dict[str, Tensor]], constants: dict, chunk_size: int) -> dict:
+    """The DiT action expert's sizes, the state and action dims, and the constants the tensors cannot tell."""
+    head = groups["action_head"]
     inner = head["model.transformer_blocks.0.attn1.to_q.weight"].shape[0]
     if inner % constants["action_expert_heads"]:
         raise ValueError(f"the release's DiT width {inner} is not a multiple of "
                          f"{constants['action_expert_heads']} heads")
-    if cosine["fc2.weight"].shape[0] != d_vis:
-        raise ValueError(f"the release's visual-token head predicts {cosine['fc2.weight'].shape[0]}-D targets, not "
-                         f"V-JEPA's {d_vis}-D: its projector-target variant is not supported")
     position_rows = head["position_embedding.weight"].shape[0]
-    if position_rows != max(1024, settings["chunk_size"]):
+    if position_rows != max(1024, chunk_size):
         raise ValueError(f"the release's action position table has {position_rows} rows; this port builds "
-                         f"max(1024, horizon) = {max(1024, settings['chunk_size'])}")
-    return settings | dict(
-        vjepa_preset=presets[0], vocab_size=vocab,
-        lora_rank=llm[layer + "self_attn.q_proj.lora_A.default.weight"].shape[0],
+                         f"max(1024, horizon) = {max(1024, chunk_size)}")
+    return dict(
         action_placeholder_token_id=constants["action_placeholder_token_id"],
         action_expert_layers=_count(head, "model.transformer_blocks."),
         action_expert_heads=constants["action_expert_heads"],
@@ -181,7 +200,6 @@ def release_settings(groups: dict[str, dict[str, Tensor]], run_config: dict, qwe
         action_expert_dropout=constants["action_expert_dropout"],
         action_expert_hidden_size=head["model.proj_out_2.weight"].shape[0],
         num_future_tokens=head["future_tokens.weight"].shape[0],
-        transition_hidden_dim=cosine["fc1.weight"].shape[0],
         state_dim=head["state_encoder.layer1.weight"].shape[1], action_dim=head["action_encoder.W1.weight"].shape[1],
     )
 
