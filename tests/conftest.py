@@ -13,7 +13,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
-from lerobot_policy_jepawam.sim.metaworld import headless
+from lerobot_policy_jepawam.sim.rendering import headless
 from lerobot_policy_jepawam.testing.tiny import write_tiny_qwen, write_tiny_vjepa
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")

@@ -5,7 +5,17 @@ import pytest
 
 from lerobot_policy_jepawam.sim.config import JepaWamFetchEnvConfig
 from lerobot_policy_jepawam.sim.fetch_env import FetchLanguageEnv
-from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, STATE_DIM, TASK_NAMES, TASKS, expert_action
+from lerobot_policy_jepawam.sim.tasks import (
+    ACTION_DIM,
+    ACTION_NAMES,
+    CAMERA_NAMES,
+    EPISODE_LENGTH,
+    FPS,
+    STATE_DIM,
+    TASK_NAMES,
+    TASKS,
+    expert_action,
+)
 
 
 @pytest.mark.parametrize("task", TASK_NAMES)
@@ -66,6 +76,20 @@ def test_expert_solves_its_task_on_fixed_seeds(task):
     assert solved >= 19, f"{task}: {solved}/20"
 
 
+def test_the_env_its_config_and_the_demos_share_the_fetch_arms_rate_and_action():
+    """One FPS, episode length and action layout (sim/tasks.py), and FPS is the simulator's: one action per 20
+    MuJoCo substeps of 2 ms."""
+    from lerobot_policy_jepawam.sim.demos import dataset_features
+
+    env = FetchLanguageEnv("reach", image_size=16)
+    cfg = JepaWamFetchEnvConfig()
+    assert env.sim.dt == pytest.approx(1 / FPS) and env.metadata["render_fps"] == cfg.fps == FPS == 25
+    assert env._max_episode_steps == cfg.episode_length == EPISODE_LENGTH
+    assert env.action_space.shape == cfg.features["action"].shape == dataset_features(16, False)["action"]["shape"]
+    assert env.action_space.shape == (ACTION_DIM,) == (len(ACTION_NAMES),) == (4,)
+    env.close()
+
+
 def test_env_config_builds_vector_envs_per_task():
     cfg = JepaWamFetchEnvConfig(task="reach,push", image_size=32)
     envs = cfg.create_envs(n_envs=2, use_async_envs=False)
@@ -114,7 +138,7 @@ def test_demo_counts_are_one_for_all_tasks_or_one_per_task():
 
 def test_demos_cli_takes_the_flags_as_readme_types_them(capsys):
     from lerobot_policy_jepawam.cli.common import parse
-    from lerobot_policy_jepawam.sim.demos import DemosConfig, cli_args
+    from lerobot_policy_jepawam.cli.demos import DemosConfig, cli_args
 
     cfg = parse(DemosConfig, cli_args(["--env.task=push", "--num_episodes=300", "--env.image_size=96", "--no-video",
                                        "--env.privileged_state", "--seed=1", "--overwrite", "--root=push"]))
@@ -127,3 +151,10 @@ def test_demos_cli_takes_the_flags_as_readme_types_them(capsys):
         message = exit_info.value.code if isinstance(exit_info.value.code, str) else ""  # what the terminal shows
         error = (capsys.readouterr().err + message).strip().splitlines()
         assert len(error) == 1 and named in error[0], error
+
+
+def test_jepawam_demos_is_the_cli_module():
+    from importlib.metadata import entry_points
+
+    (script,) = entry_points(group="console_scripts", name="jepawam-demos")
+    assert script.value == "lerobot_policy_jepawam.cli.demos:main"

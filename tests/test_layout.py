@@ -67,3 +67,21 @@ def test_no_import_circle_in_the_package():
     graph = import_graph()
     assert "lerobot_policy_jepawam.sim.tasks" in graph["lerobot_policy_jepawam.sim.fetch_env"]  # the graph is read
     assert first_cycle(graph) is None
+
+
+def test_only_the_console_scripts_import_the_console_scripts():
+    """cli/ is the top floor: every other room is importable without it, and nothing below it reaches up."""
+    cli = "lerobot_policy_jepawam.cli"
+    graph = import_graph()
+    assert "lerobot_policy_jepawam.cli.common" in graph["lerobot_policy_jepawam.cli.cache"]  # the graph is read
+    upward = {module: sorted(i for i in imports if i == cli or i.startswith(cli + "."))
+              for module, imports in graph.items() if module != cli and not module.startswith(cli + ".")}
+    assert not {module: imports for module, imports in upward.items() if imports}
+
+
+def test_every_console_script_lives_in_cli():
+    import tomllib
+
+    scripts = tomllib.loads((PACKAGE.parents[1] / "pyproject.toml").read_text())["project"]["scripts"]
+    assert {name: target for name, target in scripts.items()
+            if not target.startswith("lerobot_policy_jepawam.cli.")} == {}

@@ -1,12 +1,13 @@
 """What every `jepawam-*` CLI shares: LeRobot's command line (`--a.b=c`, `--help` listing the config's fields and
-their comments), a start without LeRobot's torchcodec notice, and bad input reported in one line."""
+their comments, a bare `--name` for a bool `switch()`), a start without LeRobot's torchcodec notice, and bad input
+reported in one line."""
 
 import argparse
 import dataclasses
 import logging
 import sys
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NoReturn, TypeVar
 
@@ -14,6 +15,8 @@ import draccus
 from lerobot.configs import parser
 from lerobot.utils.import_utils import register_third_party_plugins
 from lerobot.utils.utils import has_method
+
+from lerobot_policy_jepawam.flags import switch as switch  # the CLIs' configs take it from here with the rest
 
 T = TypeVar("T")
 
@@ -25,11 +28,6 @@ TORCHCODEC_FALLBACK = "'torchcodec' is installed but cannot be loaded"
 
 def _without_torchcodec_fallback(record: logging.LogRecord) -> bool:
     return TORCHCODEC_FALLBACK not in record.getMessage()
-
-
-def switch():
-    """A bool field that a bare `--name` sets, as `--name=true` does."""
-    return field(default=False, metadata={"custom_args": {"nargs": "?", "const": "true"}})
 
 
 @dataclass

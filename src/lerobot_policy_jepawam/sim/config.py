@@ -9,8 +9,16 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from lerobot_policy_jepawam.cli.common import switch
-from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, TASK_NAMES, check_perturbation, state_dim
+from lerobot_policy_jepawam.flags import switch
+from lerobot_policy_jepawam.sim.tasks import (
+    ACTION_DIM,
+    CAMERA_NAMES,
+    EPISODE_LENGTH,
+    FPS,
+    TASK_NAMES,
+    check_perturbation,
+    state_dim,
+)
 
 
 def split_tasks(tasks: str | None) -> list[str]:
@@ -23,9 +31,9 @@ def split_tasks(tasks: str | None) -> list[str]:
 class JepaWamFetchEnvConfig(EnvConfig):
     # One task, a comma list (each evaluated and reported separately), or "all" (a random task per episode).
     task: str | None = "reach"
-    fps: int = 25
+    fps: int = FPS
     image_size: int = 128
-    episode_length: int = 50
+    episode_length: int = EPISODE_LENGTH
     # Robustness evaluation, off by default: one of tasks.PERTURBATIONS at severity 1-3 (sim/perturbations.py).
     perturbation: str | None = None
     perturbation_level: int = 1
@@ -43,7 +51,7 @@ class JepaWamFetchEnvConfig(EnvConfig):
         size = (self.image_size, self.image_size, 3)
         self.features = {f"pixels/{cam}": PolicyFeature(FeatureType.VISUAL, size) for cam in CAMERA_NAMES}
         self.features["agent_pos"] = PolicyFeature(FeatureType.STATE, (state_dim(self.privileged_state),))
-        self.features[ACTION] = PolicyFeature(FeatureType.ACTION, (4,))
+        self.features[ACTION] = PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))
         self.features_map = {f"pixels/{cam}": f"{OBS_IMAGES}.{cam}" for cam in CAMERA_NAMES}
         self.features_map |= {"agent_pos": OBS_STATE, ACTION: ACTION}
 

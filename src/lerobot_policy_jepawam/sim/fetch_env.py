@@ -10,9 +10,10 @@ applies one of LIBERO-Plus's seven robustness dimensions (sim/perturbations.py).
 """
 
 import importlib
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless software rendering; must precede the mujoco import
+from lerobot_policy_jepawam.sim.rendering import headless
+
+headless()  # before the mujoco import below, which reads the GL backend once
 
 import farama_notifications
 import gymnasium as gym
@@ -23,7 +24,7 @@ import numpy as np
 farama_notifications.notifications.pop("gymnasium_robotics", None)
 
 from lerobot_policy_jepawam.sim.perturbations import Perturbation
-from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, TASKS, state_dim
+from lerobot_policy_jepawam.sim.tasks import ACTION_DIM, CAMERA_NAMES, EPISODE_LENGTH, FPS, TASKS, state_dim
 
 CAMERAS = {  # name: (azimuth, elevation, distance) around the table centre, in CAMERA_NAMES order
     "front": (180.0, -45.0, 0.85),
@@ -31,7 +32,6 @@ CAMERAS = {  # name: (azimuth, elevation, distance) around the table centre, in 
 }
 assert tuple(CAMERAS) == CAMERA_NAMES
 LOOKAT = (1.3, 0.75, 0.45)
-EPISODE_LENGTH = 50
 
 
 def scene_class(task: str) -> type:
@@ -50,7 +50,7 @@ def free_camera(pose: tuple[float, float, float]) -> mujoco.MjvCamera:
 
 
 class FetchLanguageEnv(gym.Env):
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
     def __init__(self, task: str = "reach", image_size: int = 128, episode_length: int = EPISODE_LENGTH,
                  perturbation: str | None = None, perturbation_level: int = 1, privileged_state: bool = False):
@@ -70,7 +70,7 @@ class FetchLanguageEnv(gym.Env):
             }),
             "agent_pos": gym.spaces.Box(-np.inf, np.inf, (state_dim(privileged_state),), np.float64),
         })
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self._select(task if task != "all" else "reach")
 
     def _select(self, task: str) -> None:

@@ -17,7 +17,6 @@ of another size to the one it was trained on (`policies/jepa_wam/camera_frames.p
 shadows it never saw (docs/metaworld.md), so train at the render you evaluate at.
 """
 
-import os
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -25,13 +24,9 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 
+from lerobot_policy_jepawam.sim.rendering import headless
+
 MT10 = "mt10"  # MetaWorld's standard ten tasks, a group beside LeRobot's difficulty groups
-
-
-def headless() -> None:
-    """EGL where no backend was chosen, before the first frame: without a display, MuJoCo's default (GLFW) makes no
-    context (`gladLoadGL error`), and LeRobot's env chooses none."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def metaworld_tasks(spec: str) -> list[str]:

@@ -20,7 +20,8 @@ import numpy as np
 from lerobot.configs.types import FeatureType
 from lerobot.envs.metaworld import TASK_NAME_TO_ID, MetaworldEnv
 
-from lerobot_policy_jepawam.sim.metaworld import JepaWamMetaworldEnvConfig, headless
+from lerobot_policy_jepawam.sim.metaworld import JepaWamMetaworldEnvConfig
+from lerobot_policy_jepawam.sim.rendering import headless
 
 RAW_OBS_DIM = 39
 # MetaWorld's experts warn once that their actions exceed [-1, 1]; here they are clipped and recorded so.

@@ -19,9 +19,9 @@ and, since every dimension and level reuses that seed, the same goals and blocks
 Everything acts on the simulator or on rendered frames, so it shows in rollout videos as well as observations.
 """
 
-import os
+from lerobot_policy_jepawam.sim.rendering import headless
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # as in fetch_env: the backend must be chosen before mujoco loads
+headless()  # before the mujoco import below, which reads the GL backend once
 
 import cv2
 import mujoco

@@ -1,5 +1,6 @@
 """The Fetch language tasks (`TASKS`): each one's gymnasium-robotics scene, English instruction and scripted expert,
-and what they all share: the two cameras, the state's layout and LIBERO-Plus's perturbation dimensions.
+and what they all share: the control rate, the episode length, the two cameras, the action's and the state's layout and
+LIBERO-Plus's perturbation dimensions.
 
 The experts read the simulator's ground truth (`FetchLanguageEnv.privileged_state`) and are stateless, so they
 recover from perturbed states, which is what DART-style noisy demonstrations need. The scenes are named, not
@@ -12,6 +13,10 @@ from typing import NamedTuple
 import numpy as np
 
 STEP = 0.05  # Fetch moves the gripper by 5 cm per unit of action
+FPS = 25  # gymnasium-robotics' Fetch steps 20 MuJoCo substeps of 2 ms per action
+EPISODE_LENGTH = 50  # gymnasium-robotics' Fetch default (`max_episode_steps`)
+ACTION_NAMES = ("dx", "dy", "dz", "gripper")  # gripper displacement in units of STEP, then open (1) / close (-1)
+ACTION_DIM = len(ACTION_NAMES)
 CAMERA_NAMES = ("front", "side")
 STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
 PRIVILEGED_DIM = 6  # block position (3, zeros in reach) and target position (3): a diagnostic, off by default

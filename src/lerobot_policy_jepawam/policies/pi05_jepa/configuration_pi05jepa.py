@@ -6,15 +6,13 @@ meaning, so `--policy.pretrained_path=lerobot/pi05_base` fills every pi05 weight
 """
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from draccus.parsers.encoding import encode, encode_choice, encode_dataclass
-from draccus.utils import is_choice_type
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from lerobot_policy_jepawam.compat import delta_queries
+from lerobot_policy_jepawam.compat import config_keys, delta_queries
 from lerobot_policy_jepawam.models.vjepa import VJEPA_PRESETS
 
 if TYPE_CHECKING:
@@ -25,6 +23,7 @@ PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 
 @PreTrainedConfig.register_subclass("pi05_jepa")
 @dataclass
+@config_keys.reads_tiny_backbones
 class PI05JepaConfig(PI05Config):
     num_future_tokens: int = 64  # a square number: the tokens are read out as a √n x √n map
     future_token_std: float = 0.02
@@ -48,9 +47,6 @@ class PI05JepaConfig(PI05Config):
 
     # pi05's processor hard-codes this (gated) tokenizer; a local directory works offline.
     tokenizer_name: str = PALIGEMMA_TOKENIZER
-    # 0.1.0 wrote a test hook, since removed, into every config.json as `"tiny_backbones": false`. draccus refuses
-    # unknown keys, so it is read past (nothing uses it; no flag sets it) and never written again (`_encode`).
-    tiny_backbones: bool = field(default=False, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         super().__post_init__()
@@ -105,14 +101,3 @@ class PI05JepaConfig(PI05Config):
         # LeRobot 0.6.1 applies one list to every observation key; the pi05_jepa processor keeps only the
         # target cameras' t+δ frame and hands pi05 the rest at t. A feature cache holds the targets already.
         return None if self.feature_cache else [0, self.future_offset]
-
-
-@encode.register(PI05JepaConfig)
-def _encode(config: PI05JepaConfig, declared_type=None) -> dict:
-    """draccus' own encoding, as a `PreTrainedConfig` or as itself, less `tiny_backbones`."""
-    if is_choice_type(declared_type):
-        encoded = encode_choice(config, declared_type)
-    else:
-        encoded = encode_dataclass(config, declared_type)
-    encoded.pop("tiny_backbones")
-    return encoded
