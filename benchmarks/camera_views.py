@@ -1,6 +1,6 @@
 """How large the block and the target appear in each camera view, along noisy expert rollouts.
 
-    PYTHONPATH=src python benchmarks/camera_views.py --task push [--front 180,-45,0.65 --side 90,-45,0.65 \\
+    PYTHONPATH=src python -m benchmarks.camera_views --task push [--front 180,-45,0.65 --side 90,-45,0.65 \\
         --lookat 1.34,0.75,0.45] [--episodes 12]
 
 Poses are MuJoCo free-camera (azimuth, elevation, distance) around `--lookat`; left out, the env's defaults

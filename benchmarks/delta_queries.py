@@ -1,7 +1,7 @@
 """The action chunk read from its column (`delta_queries`) against LeRobot 0.6.1's whole-row read, on a quickstart's
 own dataset and training run.
 
-    PYTHONPATH=src python benchmarks/delta_queries.py --quickstart outputs/quickstart --repeats 3 --train_steps 100
+    PYTHONPATH=src python -m benchmarks.delta_queries --quickstart outputs/quickstart --repeats 3 --train_steps 100
 
 Per sample: `LeRobotDataset.__getitem__` with the policy's action chunk, over the same 200 samples under each read,
 alternating, `--repeats` times; the images each read decodes are counted. Per training step: the quickstart's own
@@ -26,14 +26,15 @@ from datasets.features import Image
 from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.constants import ACTION
-from spread import spread
 
+from lerobot_policy_jepawam.cli.common import BIN
 from lerobot_policy_jepawam.cli.quickstart import BENCHMARKS, QWEN_DIR, VJEPA_FILE
 from lerobot_policy_jepawam.compat.delta_queries import LEROBOT_QUERY, query_columns
 from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
 from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
 
-BIN = Path(sys.executable).parent
+from .spread import spread
+
 REPO_ID = BENCHMARKS["jepawam_fetch"].repo_id
 # lerobot-train keeping LeRobot's own read, for the "released" rows: the jepa_wam config installs nothing, so the
 # spawned DataLoader worker, which unpickles the reader as LeRobot pickles it, keeps LeRobot's read too.

@@ -1,6 +1,6 @@
 """Why the policy computes in bf16 on a CPU only where the CPU multiplies bf16 in hardware.
 
-    PYTHONPATH=src python benchmarks/half_precision.py --repeats 3
+    PYTHONPATH=src python -m benchmarks.half_precision --repeats 3
 
 Times the full-size policy's largest matmuls (Qwen2.5-0.5B's MLP and V-JEPA ViT-L's, at the tokens of one
 two-view step) in fp32, under bf16 autocast over fp32 weights (training), and on weights held in bf16
@@ -12,10 +12,11 @@ import argparse
 import time
 
 import torch
-from spread import spread
 from torch import nn
 
 from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
+
+from .spread import spread
 
 # (name, tokens, in features, out features): one step's two views of 24x24 patches, with the instruction and the
 # 64 action placeholders for Qwen.

@@ -1,6 +1,6 @@
 """Latency of one action chunk at batch 1: deployed JEPA-WAM vs LeRobot 0.6.1 pi05 and vla_jepa, and its parts alone.
 
-    PYTHONPATH=src python benchmarks/latency.py --views 2 3 --warmup 1 --repeats 3 --json latency.json
+    PYTHONPATH=src python -m benchmarks.latency --views 2 3 --warmup 1 --repeats 3 --json latency.json
 
 All weights are random (no hub download); each model runs in a fresh process, so each peak RSS is its own: the
 peak while running chunks (the high-water mark restarts once the model is built) and, apart, the peak of building it.
@@ -598,7 +598,7 @@ def main(argv=None) -> None:
     args = parse_args(argv)
     if args.repeats < 1 or args.warmup < 0:
         sys.exit("--repeats must be at least 1 and --warmup at least 0")
-    multiprocessing.set_forkserver_preload(["__main__", *PRELOAD])
+    multiprocessing.set_forkserver_preload(PRELOAD)
     base = dict(workdir=str(args.workdir), tiny=args.tiny, device=args.device, dtype=args.dtype)
     prepared = run_child(base | {"model": "prepare"})
     if "error" in prepared:

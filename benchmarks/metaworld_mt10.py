@@ -1,6 +1,6 @@
 """jepa_wam beside LeRobot's `act` and `diffusion` on MetaWorld's MT10 (docs/metaworld.md's MT10 table).
 
-    MUJOCO_GL=egl python benchmarks/metaworld_mt10.py --output_dir=outputs/mt10 [--rows=jepa_wam,act] [--budget_min=45]
+    MUJOCO_GL=egl python -m benchmarks.metaworld_mt10 --output_dir=outputs/mt10 [--rows=jepa_wam,act] [--budget_min=45]
         [--steps=diffusion=430]
 
 Every row trains on the same demonstrations (MetaWorld's experts through LeRobot's env, the first 50 successful
@@ -40,9 +40,10 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from lerobot_policy_jepawam.cli.common import BIN, run_cli
+from lerobot_policy_jepawam.cli.evaluation import lerobot_eval
 from lerobot_policy_jepawam.cli.quickstart import (
     BENCHMARKS,
-    BIN,
     EVAL_SEED,
     QuickstartConfig,
     QuickstartEnv,
@@ -50,7 +51,6 @@ from lerobot_policy_jepawam.cli.quickstart import (
     eval_env_flags,
     jepa_wam_flags,
     record_demos,
-    run_cli,
     write_backbones,
 )
 from lerobot_policy_jepawam.data.files import write_atomically
@@ -93,7 +93,8 @@ def row_train_flags(row: str, root: Path) -> list[str]:
 
 
 def seconds_per_step(log: str, log_freq: int, skip: int) -> float:
-    """The mean time of a step from a lerobot-train log's record `skip` to its last."""
+    """The mean time of a step from a lerobot-train log's record `skip` to its last: read off the log, since
+    jepa_wam's loss record (`--policy.loss_log`) holds no times and LeRobot's act and diffusion write none."""
     stamps = [datetime.strptime(m[1], "%Y-%m-%d %H:%M:%S")
               for m in re.finditer(r"INFO (\d{4}-\d\d-\d\d [\d:]+) \S+ step:\S+ .*? loss:", log)]
     if len(stamps) < skip + 2:
@@ -196,27 +197,16 @@ def evaluate(row: str, task: str, root: Path) -> dict:
     """lerobot-eval of the row's checkpoint on one task -> its successes, episode by episode, and its seconds."""
     deploy = ["--policy.deploy_only=true"] if row.startswith("jepa_wam") else []
     env = [f for f in eval_env_flags(BENCH, task) if not f.startswith("--eval.use_async_envs")]
-    return lerobot_eval(root / row / CHECKPOINT, [*deploy, *env, f"--eval.n_episodes={EPISODES}", *EVAL_BATCH[row],
-                                                  f"--seed={EVAL_SEED}", f"--job_name={row}_{task}"],
-                        root / row / "eval" / task)
+    return evaluated(root / row / CHECKPOINT, task, [*deploy, *env, f"--eval.n_episodes={EPISODES}",
+                                                     *EVAL_BATCH[row], f"--seed={EVAL_SEED}",
+                                                     f"--job_name={row}_{task}"], root / row / "eval" / task)
 
 
-def lerobot_eval(checkpoint: Path, flags: list[str], out: Path) -> dict:
-    """lerobot-eval of `checkpoint` on the CPU with `flags` into `out`, its log beside it, unless `out` holds an
-    eval_info.json already (what a run cut short left there is cleared first) -> what the record keeps of it."""
-    if not (out / "eval_info.json").is_file():
-        shutil.rmtree(out, ignore_errors=True)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", *flags,
-                 f"--output_dir={out}"], out.with_suffix(".log"))
-    return outcome(out / "eval_info.json")
-
-
-def outcome(info: Path) -> dict:
-    """An eval_info.json's successes, episode by episode, and its seconds: what the record keeps of a task."""
-    found = json.loads(info.read_text())
-    return {"successes": [bool(s) for s in found["per_task"][0]["metrics"]["successes"]],
-            "eval_s": round(found["overall"]["eval_s"])}
+def evaluated(checkpoint: Path, task: str, flags: list[str], out: Path) -> dict:
+    """lerobot-eval of `checkpoint` on `task` with `flags` into `out`, unless `out` holds its eval_info.json already
+    -> what the records keep of a task: its successes, episode by episode, and its seconds."""
+    got = lerobot_eval(checkpoint, flags, out, resume=True)
+    return {"successes": got.successes[task], "eval_s": round(got.seconds)}
 
 
 def read_record(path: Path) -> dict:

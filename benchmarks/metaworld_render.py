@@ -1,6 +1,6 @@
 """The MT10 jepa_wam row on LeRobot's stock MetaWorld render against the fast one it was evaluated on.
 
-    MUJOCO_GL=egl python benchmarks/metaworld_render.py --mt10_dir=outputs/mt10 [--tasks=...] [--episodes=20]
+    MUJOCO_GL=egl python -m benchmarks.metaworld_render --mt10_dir=outputs/mt10 [--tasks=...] [--episodes=20]
         [--render=stock | --render=SIZExSHADOW]
 
 The fast render (`--env.type=jepawam_metaworld`: 128 px, no shadows) is what the MT10 table and the quickstart use
@@ -11,7 +11,7 @@ the same episodes of its MT10 evaluation: lerobot-eval seeds episode i alike at 
 the same scenes and the episodes pair. The default tasks are those the row solves in part and at least half the time
 (where a render that hurt would show), and reach, whose goal marker is the smallest thing any MT10 task needs.
 Each task's stock evaluation joins the row in the MT10 record (docs/metaworld_mt10.json) as it finishes, so the
-command resumes, on a new machine too once benchmarks/metaworld_mt10.py has trained the row again.
+command resumes, on a new machine too once `python -m benchmarks.metaworld_mt10` has trained the row again.
 
 `--render=480x0` (a frame side and a shadow-map side, through `--env.type=jepawam_metaworld`) evaluates one of the
 stock render's two differences at a time instead: 480 px without shadows, or 128x4096 the fast frame with
@@ -21,9 +21,9 @@ MetaWorld's shadow map.
 import argparse
 from pathlib import Path
 
-from metaworld_mt10 import CHECKPOINT, RECORD, cell, digest, lerobot_eval, mcnemar, read_record, write_record
-
 from lerobot_policy_jepawam.cli.quickstart import EVAL_SEED
+
+from .metaworld_mt10 import CHECKPOINT, RECORD, cell, digest, evaluated, mcnemar, read_record, write_record
 
 
 def first(successes: list[bool], episodes: int, what: str) -> list[bool]:
@@ -45,10 +45,10 @@ def env_flags(render: str) -> list[str]:
 def evaluate(checkpoint: Path, task: str, episodes: int, out: Path, render: str) -> dict:
     """lerobot-eval at `render` (`stock`: LeRobot's own `--env.type=metaworld`, unchanged) -> its successes and
     seconds."""
-    return lerobot_eval(checkpoint, ["--policy.deploy_only=true", *env_flags(render), f"--env.task={task}",
-                                     f"--eval.n_episodes={episodes}", "--eval.batch_size=1",
-                                     "--eval.use_async_envs=false", f"--seed={EVAL_SEED}",
-                                     f"--job_name={render}_{task}"], out)
+    return evaluated(checkpoint, task, ["--policy.deploy_only=true", *env_flags(render), f"--env.task={task}",
+                                        f"--eval.n_episodes={episodes}", "--eval.batch_size=1",
+                                        "--eval.use_async_envs=false", f"--seed={EVAL_SEED}",
+                                        f"--job_name={render}_{task}"], out)
 
 
 def main() -> None:
@@ -65,7 +65,7 @@ def main() -> None:
     row, out = record.get("jepa_wam") or {}, args.mt10_dir / "jepa_wam"
     if not row.get("train") or not (out / CHECKPOINT / "model.safetensors").is_file():
         raise SystemExit(f"{args.record} holds no jepa_wam row trained under {args.mt10_dir}: run "
-                         f"benchmarks/metaworld_mt10.py --output_dir={args.mt10_dir} --rows=jepa_wam first")
+                         f"python -m benchmarks.metaworld_mt10 --output_dir={args.mt10_dir} --rows=jepa_wam first")
     if digest(out / CHECKPOINT) != row["train"]["checkpoint"]:
         raise SystemExit(f"{out / CHECKPOINT} is not the checkpoint of the recorded jepa_wam row")
     other = "stock render (480 px, shadows)" if key == "stock" else f"render {args.render}"

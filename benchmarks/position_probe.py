@@ -6,12 +6,12 @@ Fetch's block, from demonstrations with the privileged state:
         --seed=1 --root=DIR
     jepawam-cache <the quickstart's --policy.* flags> --dataset.repo_id=local/jepawam_fetch --dataset.root=DIR \\
         --cache_dir=FEATURES          # once per encoder
-    PYTHONPATH=src python benchmarks/position_probe.py --root=DIR --features FEATURES [FEATURES ...] --pixels
+    PYTHONPATH=src python -m benchmarks.position_probe --root=DIR --features FEATURES [FEATURES ...] --pixels
 
 MetaWorld's goal of one task, from `jepawam-demos --env.type=jepawam_metaworld` (which keeps MetaWorld's raw
 observation, hand xyz first and goal xyz last, as `observation.environment_state`):
 
-    PYTHONPATH=src python benchmarks/position_probe.py --root=DIR --target=metaworld_goal \\
+    PYTHONPATH=src python -m benchmarks.position_probe --root=DIR --target=metaworld_goal \\
         --task="Reach a goal position" --held_out=5 --features FEATURES --pixels
 
 A small learner (a per-token MLP with learnt positions, attention pooling with 4 queries, an MLP head; 3,000

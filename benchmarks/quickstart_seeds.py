@@ -1,6 +1,6 @@
 """A finished quickstart run's trained and untrained policies on 50 episodes per task at each of two more eval seeds.
 
-    MUJOCO_GL=egl python benchmarks/quickstart_seeds.py --run=outputs/quickstart_metaworld [--seeds=2000,3000]
+    MUJOCO_GL=egl python -m benchmarks.quickstart_seeds --run=outputs/quickstart_metaworld [--seeds=2000,3000]
         [--episodes=50]
 
 The quickstart evaluates each policy on 20 episodes per task at eval seed 1000: what fits its 30 minutes, too few to
@@ -18,9 +18,9 @@ import argparse
 import json
 from pathlib import Path
 
-from metaworld_mt10 import cell, digest, lerobot_eval, mcnemar, read_record, write_record
-
 from lerobot_policy_jepawam.sim.config import split_tasks
+
+from .metaworld_mt10 import cell, digest, evaluated, mcnemar, read_record, write_record
 
 RECORD = Path(__file__).parents[1] / "docs" / "quickstart_episodes.json"
 CHECKPOINTS = {"untrained": "untrained/pretrained_model", "trained": "train/checkpoints/last/pretrained_model"}
@@ -29,9 +29,9 @@ CHECKPOINTS = {"untrained": "untrained/pretrained_model", "trained": "train/chec
 def evaluate(checkpoint: Path, env_flags: list[str], task: str, seed: int, episodes: int, out: Path) -> dict:
     """lerobot-eval of one policy on one task at one eval seed -> its successes, episode by episode, and seconds."""
     flags = [f for f in env_flags if not f.startswith("--env.task=")]
-    return lerobot_eval(checkpoint, ["--policy.deploy_only=true", *flags, f"--env.task={task}",
-                                     f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(episodes, 10)}",
-                                     f"--seed={seed}", f"--job_name={out.parent.name}_{task}"], out)
+    return evaluated(checkpoint, task, ["--policy.deploy_only=true", *flags, f"--env.task={task}",
+                                        f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(episodes, 10)}",
+                                        f"--seed={seed}", f"--job_name={out.parent.name}_{task}"], out)
 
 
 def pair_line(label: str, untrained: list[bool], trained: list[bool], per_seed: list[list[bool]]) -> str:

@@ -1,6 +1,6 @@
 """The MetaWorld quickstart's recipe trained at LeRobot's stock render, evaluated on LeRobot's stock env.
 
-    MUJOCO_GL=egl python benchmarks/quickstart_stock.py --run=outputs/quickstart_metaworld [--task=...]
+    MUJOCO_GL=egl python -m benchmarks.quickstart_stock --run=outputs/quickstart_metaworld [--task=...]
         [--seed=2000] [--episodes=50]
 
 The quickstart trains and evaluates at the fast render (128 px, no shadows); a LeRobot user evaluates with
@@ -9,7 +9,7 @@ loses episodes (docs/metaworld.md). This takes a finished quickstart run and rec
 the same expert seeds through LeRobot's stock env (`jepawam-demos --env.type=metaworld`), then caches and trains
 with the run's own backbones, flags, steps and seed, and evaluates on `--task` at eval seed `--seed` on LeRobot's
 stock env both this checkpoint and the run's own. Each is paired episode by episode with the run's checkpoint on the
-fast render at the same seed, which benchmarks/quickstart_seeds.py has recorded.
+fast render at the same seed, which `python -m benchmarks.quickstart_seeds` has recorded.
 
 Each evaluation joins that record (docs/quickstart_episodes.json, under "metaworld_stock") as it finishes, beside
 the stock-trained checkpoint's digest, so the command resumes; training is redone whole if its checkpoint is missing.
@@ -20,10 +20,10 @@ import json
 import shutil
 from pathlib import Path
 
-from metaworld_mt10 import cell, digest, mcnemar, read_record, write_record
-from quickstart_seeds import CHECKPOINTS, RECORD, evaluate
-
 from lerobot_policy_jepawam.cli.quickstart import cache_and_train
+
+from .metaworld_mt10 import cell, digest, mcnemar, read_record, write_record
+from .quickstart_seeds import CHECKPOINTS, RECORD, evaluate
 
 STOCK_ENV = ["--env.type=metaworld", "--eval.use_async_envs=true"]  # LeRobot's own env, unchanged
 
@@ -54,7 +54,7 @@ def run(run_dir: Path, out: Path, task: str, seed: int, episodes: int, record_pa
     fast = record.get("metaworld", {})
     if digest(run_dir / CHECKPOINTS["trained"]) != fast.get("checkpoints", {}).get("trained"):
         raise SystemExit(f"{record_path} holds no fast-render episodes of {run_dir}'s trained checkpoint: run "
-                         f"benchmarks/quickstart_seeds.py --run={run_dir} first")
+                         f"python -m benchmarks.quickstart_seeds --run={run_dir} first")
     baseline = fast["episodes"]["trained"].get(str(seed), {}).get(task)
     if baseline is None or len(baseline["successes"]) != episodes:
         raise SystemExit(f"{record_path} holds no {episodes} fast-render episodes of {task} at seed {seed}")

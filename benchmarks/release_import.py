@@ -1,6 +1,6 @@
 """`jepawam-import` at full size: wall time and peak RSS, then the imported directory loaded and acting once.
 
-    PYTHONPATH=src python benchmarks/release_import.py --root /tmp/release_import
+    PYTHONPATH=src python -m benchmarks.release_import --root /tmp/release_import
 
 Writes a synthetic release in the published layout (their README's `hf download` paths) with random weights:
 `checkpoints/libero/<run>/{config.json, dataset_statistics.json, checkpoints/step-040000-epoch-37-loss=0.0262.pt}`,

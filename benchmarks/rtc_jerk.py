@@ -1,7 +1,7 @@
 """Action jerk at chunk boundaries with and without real-time chunking (RTC), on the embedded Fetch env.
 
-    PYTHONPATH=src python benchmarks/rtc_jerk.py --checkpoint outputs/.../pretrained_model --task reach
-    PYTHONPATH=src python benchmarks/rtc_jerk.py            # an untrained `preset=tiny` policy written on the fly
+    PYTHONPATH=src python -m benchmarks.rtc_jerk --checkpoint outputs/.../pretrained_model --task reach
+    PYTHONPATH=src python -m benchmarks.rtc_jerk            # an untrained `preset=tiny` policy written on the fly
 
 Each seed runs one episode per schedule, all from the same env seed and noise seed:
 - sync: lerobot-eval's `select_action`: execute `n_action_steps`, then the robot waits for the next chunk;

@@ -1,6 +1,6 @@
 """Training step of JEPA-WAM with and without the frozen-feature cache: same policy, same batches, same run.
 
-    PYTHONPATH=src python benchmarks/train_step.py --size quickstart full --json train_step.json
+    PYTHONPATH=src python -m benchmarks.train_step --size quickstart full --json train_step.json
 
 Each step is timed from the DataLoader to the optimizer update (decoding, preprocessing, forward, backward, AdamW),
 since the cache also spares the decoding of the t+δ frames. Weights are random (`--size full` writes a random
@@ -11,7 +11,6 @@ import argparse
 import json
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -20,10 +19,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np
 import torch
-
-sys.path.insert(0, str(Path(__file__).parent))
-from latency import SDPA_FLOPS, compute_name, prepare_backbones, qwen25_dir
 from torch.utils.flop_counter import FlopCounterMode
+
+from .latency import SDPA_FLOPS, compute_name, prepare_backbones, qwen25_dir
 
 LIBERO_CAMERAS = ["observation.images.image", "observation.images.image2"]
 # (image size of the camera frames, batch size, policy overrides) per size

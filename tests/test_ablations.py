@@ -2,7 +2,7 @@
 one of them trains, saves, deploys, and reads a feature cache that holds its own target."""
 
 import json
-import re
+import statistics
 
 import pytest
 import torch
@@ -24,6 +24,7 @@ from transformers.models.qwen2.modeling_qwen2 import Qwen2DecoderLayer
 
 import lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam as modeling
 from lerobot_policy_jepawam.cli.cache import frame_batches
+from lerobot_policy_jepawam.cli.quickstart import recorded_losses
 from lerobot_policy_jepawam.data.feature_cache import FeatureCache, build
 from lerobot_policy_jepawam.models.representation import encode_current, joint_target
 from lerobot_policy_jepawam.models.transition_head import IRepaHead, TransitionHead, spatial_normalise
@@ -224,17 +225,24 @@ def test_full_size_irepa_head():
 
 @pytest.mark.slow
 def test_the_ablated_policy_trains_and_evaluates_through_lerobots_clis(backbones, tmp_path):
-
+    """A seeded run's loss record: both losses fall over its 40 steps (the mean of the last 10 below that of the
+    first 10). The learning rate is the tiny model's tenfold and each sample takes 8 flow draws: at its own the
+    action loss falls too little in 40 steps to tell from one batch of random frames to the next."""
     data = write_dataset(tmp_path / "data")
     switches = dict(transition_target="endpoint_diff", transition_layer=1, alignment="irepa",
                     action_conditioning="full_hidden")
     out = tmp_path / "train"
-    log = _run([str(BIN / "lerobot-train"), "--policy.type=jepa_wam", *_policy_flags(backbones),
-                *[f"--policy.{k}={v}" for k, v in switches.items()], "--dataset.repo_id=local/jepawam_toy",
-                f"--dataset.root={data}", "--batch_size=2", "--num_workers=0", "--log_freq=1", "--steps=2",
-                "--save_freq=2", "--wandb.enable=false", f"--output_dir={out}"], tmp_path)
-    assert min(float(x) for x in re.findall(r"transition_loss:([0-9.]+)", log)) > 0
-    ckpt = out / "checkpoints" / "000002" / "pretrained_model"
+    _run([str(BIN / "lerobot-train"), "--policy.type=jepa_wam", *_policy_flags(backbones),
+          *[f"--policy.{k}={v}" for k, v in switches.items()], "--policy.optimizer_lr=1e-2",
+          "--policy.flow_samples_per_condition=8", f"--policy.loss_log={out / 'losses.jsonl'}",
+          "--dataset.repo_id=local/jepawam_toy", f"--dataset.root={data}", "--batch_size=4", "--num_workers=0",
+          "--log_freq=10", "--steps=40", "--save_freq=40", "--seed=1", "--wandb.enable=false", f"--output_dir={out}"],
+         tmp_path)
+    steps, terms = recorded_losses(out / "losses.jsonl")
+    assert steps == list(range(1, 41)) and min(terms["transition_loss"]) > 0
+    for term in ("action_loss", "transition_loss"):
+        assert statistics.mean(terms[term][-10:]) < statistics.mean(terms[term][:10]), (term, terms[term])
+    ckpt = out / "checkpoints" / "000040" / "pretrained_model"
     saved = json.loads((ckpt / "config.json").read_text())
     assert {k: saved[k] for k in switches} == switches
     eval_dir = tmp_path / "eval"

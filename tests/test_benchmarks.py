@@ -1,5 +1,6 @@
 """The benchmarks end to end on tiny models: latency (every row built in a process of its own) and the training
-step with and without the feature cache, timed and written out; and the training-loss figure's reading of a log."""
+step with and without the feature cache, timed and written out; the training-loss figure's reading of a loss record
+and of a log; and the drivers of the docs' tables, their pieces alone."""
 
 import json
 import os
@@ -11,16 +12,23 @@ import psutil
 import pytest
 import torch
 
-SCRIPT = Path(__file__).parents[1] / "benchmarks" / "latency.py"
+ROOT = Path(__file__).parents[1]  # where `python -m benchmarks.<name>` runs them
 PARTS = ["jepa_wam.vjepa_encoder", "jepa_wam.qwen_trunk", "jepa_wam.dit_expert"]
 ROWS = ["jepa_wam", "jepa_wam.trainable", "pi05", "vla_jepa", *PARTS]
 COLUMNS = ("model | views | compute | median ms | min-max ms | x pi05 | GFLOP | GFLOP/s | peak RSS MB | build peak MB"
            " | weight MB")
 
 
+@pytest.fixture(autouse=True)
+def _benchmarks_importable(monkeypatch):
+    """`benchmarks` is a package at the repository root, which `python -m pytest` puts on sys.path and a bare
+    `pytest` does not."""
+    monkeypatch.syspath_prepend(ROOT)
+
+
 def _run(cmd: list[str], timeout: int) -> str:
     env = os.environ | {"HF_HUB_OFFLINE": "1"}
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     try:
         out, _ = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -52,7 +60,7 @@ def test_tiny_latency_benchmark(tmp_path):
 
     out_json = tmp_path / "latency.json"
     # Three views here, two in the bf16 run below: each row is a process of its own, so one setting each.
-    log = _run([sys.executable, str(SCRIPT), "--tiny", "--repeats", "1", "--warmup", "0", "--views", "3",
+    log = _run([sys.executable, "-m", "benchmarks.latency", "--tiny", "--repeats", "1", "--warmup", "0", "--views", "3",
                 "--workdir", str(tmp_path / "backbones"), "--json", str(out_json)], timeout=120)
     report = json.loads(out_json.read_text())
     assert report["meta"]["random_init"] and report["meta"]["tiny"]
@@ -90,9 +98,9 @@ def test_tiny_latency_benchmark_in_bf16(tmp_path):
     from lerobot_policy_jepawam.policies.jepa_wam.precision import cpu_has_native
 
     out_json = tmp_path / "latency.json"
-    _run([sys.executable, str(SCRIPT), "--tiny", "--repeats", "1", "--warmup", "0", "--views", "2", "--dtype",
-          "bfloat16", "--models", "jepa_wam", "jepa_wam.trainable", "pi05", "jepa_wam.dit_expert", "--workdir",
-          str(tmp_path / "backbones"), "--json", str(out_json)], timeout=120)
+    _run([sys.executable, "-m", "benchmarks.latency", "--tiny", "--repeats", "1", "--warmup", "0", "--views", "2",
+          "--dtype", "bfloat16", "--models", "jepa_wam", "jepa_wam.trainable", "pi05", "jepa_wam.dit_expert",
+          "--workdir", str(tmp_path / "backbones"), "--json", str(out_json)], timeout=120)
     rows = {row["model"]: row for row in json.loads(out_json.read_text())["rows"]}
     native = cpu_has_native(torch.bfloat16)
     jepa_wam = "bfloat16" if native else "float32"  # emulated bf16 is not used
@@ -107,7 +115,7 @@ def test_tiny_latency_benchmark_in_bf16(tmp_path):
 def test_tiny_train_step_benchmark(tmp_path):
     from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
     out_json = tmp_path / "train_step.json"
-    log = _run([sys.executable, str(SCRIPT.with_name("train_step.py")), "--size", "tiny", "--steps", "1",
+    log = _run([sys.executable, "-m", "benchmarks.train_step", "--size", "tiny", "--steps", "1",
                 "--warmup", "1", "--workdir", str(tmp_path), "--json", str(out_json)], timeout=120)
     (row,) = json.loads(out_json.read_text())
     assert "random initialisation" in log and row["size"] == "tiny"
@@ -127,21 +135,25 @@ def test_tiny_train_step_benchmark(tmp_path):
     assert row["flop_ratio"] == pytest.approx(row["cached"]["gflop"] / row["on_the_fly"]["gflop"])
 
 
-def test_training_losses_figure_places_each_record_at_its_step(tmp_path, monkeypatch):
-    """lerobot-train prints step 1025 as "step:1K"; the figure's steps come from the record's index instead."""
-    monkeypatch.syspath_prepend(SCRIPT.parent)
-    from training_losses import losses
+def test_training_losses_figure_reads_a_loss_record_or_else_a_log(tmp_path):
+    """A jepa_wam run's panel comes from its loss record, averaged over `--window` steps; a run without one (LeRobot's
+    act, diffusion) from its log, each record placed by its index: lerobot-train prints step 1025 as "step:1K"."""
+    from benchmarks.training_losses import losses
 
+    record = tmp_path / "losses.jsonl"
+    record.write_text("".join(json.dumps({"step": s, "loss": s / 4, "action_loss": s / 8, "transition_loss": 0.5})
+                              + "\n" for s in range(1, 5)))
+    assert losses(record, 2) == ([2, 4], {"loss": [0.375, 0.875], "action_loss": [0.1875, 0.4375],
+                                          "transition_loss": [0.5, 0.5]})
     lines = [f"INFO ot_train.py:641 step:{'1K' if n >= 1000 else n} smpl:1 ep:1 epch:0.1 loss:{1 / n:.3f} grdn:1.0 "
-             f"lr:1e-04 action_loss:{0.5 / n:.3f} transition_loss:0.100" for n in range(500, 1501, 500)]
-    log = "\n".join(["{'log_freq': 500, 'steps': 1500}", *lines])
-    steps, terms = losses(log)
-    assert steps == [500, 1000, 1500]
-    assert terms == {"loss": [0.002, 0.001, 0.001], "action_loss": [0.001, 0.001, 0.0],
-                     "transition_loss": [0.1, 0.1, 0.1]}
-    (tmp_path / "a.log").write_text(log)
-    _run([sys.executable, str(SCRIPT.parent / "training_losses.py"), f"--output={tmp_path / 'fig.png'}",
-          f"run a={tmp_path / 'a.log'}"], timeout=120)
+             f"lr:1e-04 l1_loss:{0.5 / n:.3f}" for n in range(500, 1501, 500)]
+    log = tmp_path / "train.log"
+    log.write_text("\n".join(["{'log_freq': 500, 'steps': 1500}", *lines]))
+    assert losses(log, 2) == ([500, 1000, 1500], {"loss": [0.002, 0.001, 0.001], "l1_loss": [0.001, 0.001, 0.0]})
+    with pytest.raises(ValueError, match="no training losses"):
+        losses(record, 5)  # fewer steps than a window: lerobot-train would have logged none
+    _run([sys.executable, "-m", "benchmarks.training_losses", f"--output={tmp_path / 'fig.png'}", "--window=2",
+          f"jepa_wam={record}", f"ACT={log}"], timeout=120)
     assert (tmp_path / "fig.png").stat().st_size > 0
 
 
@@ -149,8 +161,7 @@ def test_mt10_benchmark_resumes_and_tabulates_what_is_evaluated(tmp_path, monkey
     """The MT10 driver's pieces that decide its table: a row's time per step from its calibration log, each task's
     evaluation kept and not rerun, per task, group and overall successes with Wilson intervals, and each row paired
     against the first on the same episodes."""
-    monkeypatch.syspath_prepend(SCRIPT.parent)
-    import metaworld_mt10 as mt10
+    from benchmarks import metaworld_mt10 as mt10
 
     stamps = ["12:00:00", "12:00:09", "12:00:11", "12:00:13"]  # steps 5-10 slow, as data first comes from disk
     log = "\n".join(f"INFO 2026-12-21 {t} ot_train.py:641 step:{5 * (n + 1)} smpl:8 loss:1.0 grdn:1.0"
@@ -168,7 +179,8 @@ def test_mt10_benchmark_resumes_and_tabulates_what_is_evaluated(tmp_path, monkey
         out = tmp_path / row / "eval" / task
         out.mkdir(parents=True)
         metrics = {"successes": [True] * wins + [False] * (50 - wins)}
-        info = {"per_task": [{"metrics": metrics}], "overall": {"eval_s": 61.4}}
+        info = {"per_task": [{"task_group": task, "task_id": 0, "metrics": metrics}],
+                "per_group": {task: {"pc_success": 2.0 * wins}}, "overall": {"eval_s": 61.4}}
         (out / "eval_info.json").write_text(json.dumps(info))
         return {"successes": metrics["successes"], "eval_s": 61}
 
@@ -194,8 +206,7 @@ def test_mt10_record_resumes_a_row_on_a_new_machine(tmp_path, monkeypatch):
     """The MT10 table's record outlives --output_dir: on a machine without it a row is trained again for its recorded
     steps, without calibrating, and only its unrecorded tasks are evaluated, each written to the record as it
     finishes; a checkpoint trained again that is not the recorded one stops the run by name."""
-    monkeypatch.syspath_prepend(SCRIPT.parent)
-    import metaworld_mt10 as mt10
+    from benchmarks import metaworld_mt10 as mt10
 
     monkeypatch.setattr(mt10, "prepare", lambda cfg, root: None)
     trainings, evaluations, weights = [], [], ["abc"]
@@ -227,8 +238,8 @@ def test_mt10_record_resumes_a_row_on_a_new_machine(tmp_path, monkeypatch):
     # A row the record lacks trains for the steps it is given; --steps must name rows that run.
     mt10.run(tmp_path / "out", ["diffusion"], 60.0, path, {"diffusion": 430}, tasks="reach-v3", rollouts="50")
     assert trainings[-1] == ("diffusion", 430)
-    bad = subprocess.run([sys.executable, str(SCRIPT.parent / "metaworld_mt10.py"), "--rows=act",
-                          "--steps=diffusion=4"], capture_output=True, text=True, timeout=120)
+    bad = subprocess.run([sys.executable, "-m", "benchmarks.metaworld_mt10", "--rows=act", "--steps=diffusion=4"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode == 2 and "--steps: ['diffusion'] not in --rows ['act']" in bad.stderr
 
     with pytest.raises(SystemExit, match=r"--steps: act is recorded at 7 steps, not 99"):
@@ -246,8 +257,7 @@ def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypa
     record as it finishes and is not run again, and a render of one setting apart joins it under its own key; no
     recorded row, too few episodes, a render that is not one or a checkpoint that is not the recorded row's is
     refused by name."""
-    monkeypatch.syspath_prepend(SCRIPT.parent)
-    import metaworld_render as render
+    from benchmarks import metaworld_render as render
 
     fast, stock = [True, True, False, False], [True, False, True, False]
     assert render.pair_line("reach-v3", fast, stock) == \
@@ -297,8 +307,7 @@ def test_quickstart_seeds_pairs_both_policies_on_each_seeds_episodes(tmp_path, m
     and joins the record as it finishes; the table pools both seeds per task and over the tasks and pairs trained
     with untrained; a run whose checkpoint is not the recorded one, a different --episodes and a run that has not
     finished are refused by name."""
-    monkeypatch.syspath_prepend(SCRIPT.parent)
-    import quickstart_seeds as seeds
+    from benchmarks import quickstart_seeds as seeds
 
     run, record = tmp_path / "run", tmp_path / "record.json"
     with pytest.raises(SystemExit, match=r"results.json is missing: run `jepawam-quickstart --output_dir="):
@@ -344,15 +353,14 @@ def test_quickstart_stock_pairs_both_checkpoints_on_the_stock_env_with_the_fast_
     evaluation joins the record as it finishes, and each is paired with the recorded fast-render episodes of the
     run's trained checkpoint at the same seed; a run without those episodes, or a stock-trained checkpoint that is
     not the recorded one, is refused by name."""
-    monkeypatch.syspath_prepend(SCRIPT.parent)
-    import quickstart_stock as stock
+    from benchmarks import quickstart_stock as stock
 
     run, out, record = tmp_path / "run", tmp_path / "run_stock", tmp_path / "record.json"
     for root in (run, out):
         (root / stock.CHECKPOINTS["trained"]).mkdir(parents=True)
         (root / stock.CHECKPOINTS["trained"] / "model.safetensors").write_bytes(root.name.encode())
     monkeypatch.setattr(stock, "train_at_stock_render", lambda _, out_dir: out_dir / stock.CHECKPOINTS["trained"])
-    with pytest.raises(SystemExit, match=r"holds no fast-render episodes of .* benchmarks/quickstart_seeds.py --run="):
+    with pytest.raises(SystemExit, match=r"no fast-render episodes of .* python -m benchmarks.quickstart_seeds --run="):
         stock.run(run, out, "reach-v3", 2000, 4, record)
     fast = [True, True, True, False]
     record.write_text(json.dumps({"metaworld": {

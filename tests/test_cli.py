@@ -4,7 +4,6 @@ directory that is all the eval machine has."""
 
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -22,12 +21,13 @@ from helpers import (
     _policy_flags,
     _run,
     assert_global_quantiles,
+    make_batch,
     saved_normaliser_stats,
     write_dataset,
 )
 
-from lerobot_policy_jepawam.cli import quickstart
-from lerobot_policy_jepawam.cli.quickstart import PRETRAINED_ENCODER
+from lerobot_policy_jepawam.cli import evaluation, quickstart
+from lerobot_policy_jepawam.cli.quickstart import LOSS_LOG, PRETRAINED_ENCODER, recorded_losses
 from lerobot_policy_jepawam.data.feature_cache import FeatureCache, encoder_fingerprint
 from lerobot_policy_jepawam.models.vjepa import build_encoder, load_pretrained
 from lerobot_policy_jepawam.testing.tiny import write_tiny_qwen, write_tiny_vjepa
@@ -87,48 +87,73 @@ def test_dataset_delivers_t_and_t_plus_delta_clamped_at_episode_end(tmp_path, ma
         assert item[f"{cam}_is_pad"].tolist() == [False, t + 3 > 11]
 
 
-def _logged_losses(log: str) -> dict[int, str]:
-    """step -> the logged loss fields of that step's line (LeRobot prints `step:N ... loss:x ...`)."""
-    out = {}
-    for line in log.splitlines():
-        m = re.search(r"step:(\d+)\S* .*?(loss:\S+).*?(action_loss:\S+).*?(transition_loss:\S+)", line)
-        if m:
-            out[int(m.group(1))] = " ".join(m.groups()[1:])
-    return out
+def _recorded(record: Path) -> dict[int, list[dict]]:
+    """step -> every line a `--policy.loss_log` record holds of it, in order."""
+    lines = {}
+    for line in record.read_text().splitlines():
+        entry = json.loads(line)
+        lines.setdefault(entry["step"], []).append(entry)
+    return lines
+
+
+def test_the_loss_record_is_written_where_set_by_rank_0_alone(make_config, tmp_path, monkeypatch):
+    """`update`, which lerobot-train calls after each optimizer step, appends that step's losses: only on rank 0 of
+    a multi-process run, and nowhere when `loss_log` is unset."""
+    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import JepaWamPolicy
+
+    record = tmp_path / "run" / "losses.jsonl"
+    policy = JepaWamPolicy(make_config(loss_log=str(record)))
+    loss, logs = policy.forward(make_batch())
+    policy.update()
+    assert _recorded(record) == {1: [{"step": 1, "loss": loss.item(), **logs}]}
+    with monkeypatch.context() as rank_1:
+        rank_1.setattr(torch.distributed, "is_initialized", lambda: True)
+        rank_1.setattr(torch.distributed, "get_rank", lambda: 1)
+        policy.forward(make_batch())
+        policy.update()
+    assert list(_recorded(record)) == [1] and int(policy.train_step) == 2
+    unset = JepaWamPolicy(make_config())
+    (tmp_path / "cwd").mkdir()
+    monkeypatch.chdir(tmp_path / "cwd")
+    unset.forward(make_batch())
+    unset.update()
+    assert not any(Path().iterdir())
 
 
 @pytest.mark.slow
 def test_train_resume_exactly_and_eval_from_a_self_contained_checkpoint(tmp_path):
-    """4 steps straight == the same run resumed (--resume=true) from its step-2 checkpoint: same logged losses,
-    same parameters; resumed again, it runs on to 6. Then lerobot-eval on that checkpoint directory alone."""
+    """4 steps straight == the same run resumed (--resume=true) from its step-2 checkpoint: the same losses in the
+    loss record, which the resumed run appends to, and the same parameters; resumed again, it runs on to 6. Then
+    lerobot-eval on that checkpoint directory alone."""
     from safetensors.torch import load_file
 
     backbones = SimpleNamespace(qwen=write_tiny_qwen(tmp_path / "backbones" / "qwen", corpus=TASKS),
                                 vjepa=write_tiny_vjepa(tmp_path / "backbones" / "vjepa.pt"))
     data = write_dataset(tmp_path / "data")
     out = tmp_path / "train"
-    ckpts = out / "checkpoints"
-    log = _run([str(BIN / "lerobot-train"), "--policy.type=jepa_wam", *_policy_flags(backbones),
-                "--dataset.repo_id=local/jepawam_toy", f"--dataset.root={data}", "--batch_size=2", "--num_workers=0",
-                "--log_freq=1", "--save_freq=2", "--wandb.enable=false", "--seed=3", "--steps=4",
-                f"--output_dir={out}"], tmp_path)
-    # Both losses are logged, and the transition loss is live (future frames arrived through delta indices).
-    transition = [float(x) for x in re.findall(r"transition_loss:([0-9.]+)", log)]
-    assert "action_loss:" in log and transition and min(transition) > 0
+    ckpts, record = out / "checkpoints", out / LOSS_LOG
+    _run([str(BIN / "lerobot-train"), "--policy.type=jepa_wam", *_policy_flags(backbones),
+          "--dataset.repo_id=local/jepawam_toy", f"--dataset.root={data}", "--batch_size=2", "--num_workers=0",
+          "--log_freq=1", "--save_freq=2", "--wandb.enable=false", "--seed=3", "--steps=4",
+          f"--policy.loss_log={record}", f"--output_dir={out}"], tmp_path)
+    # Both losses are recorded, and the transition loss is live (future frames arrived through delta indices).
+    straight = _recorded(record)
+    assert sorted(straight) == [1, 2, 3, 4]
+    assert all(line["action_loss"] > 0 and line["transition_loss"] > 0 for (line,) in straight.values())
     ckpt = ckpts / "000004" / "pretrained_model"
     assert (ckpt / "model.safetensors").is_file() and (ckpt / "qwen" / "tokenizer.json").is_file()
     # Normalised by the quantiles of all frames (not LeRobot's per-episode averages), then the state clamped.
     assert_global_quantiles(saved_normaliser_stats(ckpt), data)
     assert "jepa_wam_clamp_state" in (ckpt / "policy_preprocessor.json").read_text()
 
-    straight, straight_weights = _logged_losses(log), load_file(ckpt / "model.safetensors")
+    straight_weights = load_file(ckpt / "model.safetensors")
     shutil.rmtree(ckpts / "000004")
     (ckpts / "last").unlink()
     (ckpts / "last").symlink_to("000002")
-    resumed = _logged_losses(_run([str(BIN / "lerobot-train"), "--resume=true",
-                                   f"--config_path={ckpts / '000002' / 'pretrained_model' / 'train_config.json'}"],
-                                  tmp_path))
-    assert sorted(resumed) == [3, 4] and all(resumed[s] == straight[s] for s in (3, 4)), (straight, resumed)
+    _run([str(BIN / "lerobot-train"), "--resume=true",
+          f"--config_path={ckpts / '000002' / 'pretrained_model' / 'train_config.json'}"], tmp_path)
+    resumed = _recorded(record)  # the saved config holds `loss_log`: steps 3 and 4 again, after the first run's
+    assert sorted(resumed) == [1, 2, 3, 4] and all(resumed[s] == straight[s] * 2 for s in (3, 4)), resumed
     assert json.loads((ckpts / "000004" / "training_state" / "training_step.json").read_text())["step"] == 4
     weights = load_file(ckpt / "model.safetensors")
     assert weights.keys() == straight_weights.keys() and all(torch.equal(weights[k], straight_weights[k])
@@ -165,7 +190,8 @@ def test_two_process_training_keeps_ranks_identical(tmp_path, backbones):
            str(SUPPORT / "train_with_rank_probe.py"),
            "--policy.type=jepa_wam", *_policy_flags(backbones), "--dataset.repo_id=local/jepawam_toy",
            f"--dataset.root={data}", "--batch_size=1", "--num_workers=0", "--log_freq=1", "--steps=3",
-           "--save_checkpoint=false", "--wandb.enable=false", f"--output_dir={tmp_path / 'out'}"]
+           f"--policy.loss_log={tmp_path / 'losses.jsonl'}", "--save_checkpoint=false", "--wandb.enable=false",
+           f"--output_dir={tmp_path / 'out'}"]
     bound_s, rank_deadline_s = 240, 180  # a run takes ~15 s alone; the margin is for a loaded machine
     os.environ.update({"JEPAWAM_PROBE_DIR": str(probe), "JEPAWAM_RANK_DEADLINE_S": str(rank_deadline_s)})
     try:
@@ -178,6 +204,7 @@ def test_two_process_training_keeps_ranks_identical(tmp_path, backbones):
     assert len(ranks[0]) == len(ranks[1]) == 3
     assert [s["params"] for s in ranks[0]] == [s["params"] for s in ranks[1]]
     assert all(s["logged"] == ["action_loss", "transition_loss"] for r in ranks for s in r)
+    assert {step: len(lines) for step, lines in _recorded(tmp_path / "losses.jsonl").items()} == {1: 1, 2: 1, 3: 1}
 
 
 def _hung_ranks(probe: Path) -> str:
@@ -201,7 +228,8 @@ def test_quickstart_smoke_runs_end_to_end(tmp_path, monkeypatch):
     # jepawam-cache wrote the frozen features and their targets, and lerobot-train's transition loss read them.
     assert "feature cache ready" in (out / "cache.log").read_text()
     assert FeatureCache(out / "features").meta["contents"] == ["current", "target"]
-    assert min(float(x) for x in re.findall(r"transition_loss:([0-9.]+)", (out / "train.log").read_text())) > 0
+    steps, terms = recorded_losses(out / "train" / LOSS_LOG)
+    assert steps == [1, 2, 3] and min(terms["transition_loss"]) > 0
     for checkpoint in (out / "train" / "checkpoints" / "last", out / "untrained"):
         saved = json.loads((checkpoint / "pretrained_model" / "config.json").read_text())
         assert saved["transition_target"] == "future"
@@ -220,7 +248,7 @@ def test_quickstart_smoke_runs_end_to_end(tmp_path, monkeypatch):
 
 
 def test_quickstart_terminal_shows_progress_and_errors_not_library_noise(tmp_path):
-    from lerobot_policy_jepawam.cli.quickstart import _shown, run_cli
+    from lerobot_policy_jepawam.cli.common import _shown, run_cli
 
     step = "INFO 2026-12-15 21:14:42 ot_train.py:641 step:3 smpl:12 loss:2.503"
     assert _shown("Training:  10%|#  | 3/30 " + step + "\n") == step  # behind a progress bar
@@ -296,7 +324,8 @@ def test_quickstart_encoder_may_be_a_pretrained_file_of_its_preset_and_nothing_e
 # The console scripts whose parsing is LeRobot's (cli/common.py), each with a field its `--help` must list.
 SCRIPTS = {"jepawam-cache": "--cache_dir", "jepawam-fit-check": "--heldout_every",
            "jepawam-pretrain-encoder": "--mask_blocks", "jepawam-quickstart": "--eval_episodes",
-           "jepawam-robustness": "--videos_per_cell", "jepawam-stats": "--dataset.repo_id"}
+           "jepawam-robustness": "--videos_per_cell", "jepawam-stats": "--dataset.repo_id",
+           "jepawam-diagnose": "--gap_seconds"}
 
 
 @pytest.mark.slow  # two interpreters importing LeRobot per script: ~30 s of CPU each
@@ -315,14 +344,18 @@ def test_console_script_answers_help_and_a_bad_flag_without_library_noise(script
     assert bad_err == f"{script}: error: unrecognized arguments: --no_such_flag=1\n"
 
 
-def test_loss_plot_reads_steps_past_a_thousand(tmp_path, monkeypatch):
-    """lerobot-train logs step 1025 as "step:1K"; the plot places each line by its index instead."""
+def test_loss_plot_draws_the_record_as_lerobot_train_logs_it(tmp_path, monkeypatch):
+    """Each point the mean of a --log_freq window of recorded steps, at its last; a step a resumed run recorded
+    again counts by its last line, and a window the run did not finish is not drawn."""
     import matplotlib.axes
 
     from lerobot_policy_jepawam.cli.quickstart import _plot_losses
 
-    log = "".join(f"INFO step:{s if s < 1000 else f'{round(s / 1000)}K'} smpl:1K loss:1.0 "
-                  f"action_loss:{s / 1e4:.4f} transition_loss:0.5\n" for s in range(500, 2001, 500))
+    record = tmp_path / "losses.jsonl"
+    steps = [*range(1, 5), 3, 4, 5]  # resumed from step 2's checkpoint, then stopped at 5
+    record.write_text("".join(json.dumps({"step": s, "loss": 1.0, "action_loss": s / 4 + (n > 4),
+                                          "transition_loss": 0.5, "wm_weight": [0.1]}) + "\n"
+                              for n, s in enumerate(steps, 1)))
     plotted, plot = [], matplotlib.axes.Axes.plot
 
     def spy(ax, x, y, **kwargs):
@@ -330,6 +363,45 @@ def test_loss_plot_reads_steps_past_a_thousand(tmp_path, monkeypatch):
         return plot(ax, x, y, **kwargs)
 
     monkeypatch.setattr(matplotlib.axes.Axes, "plot", spy)
-    _plot_losses(log, 500, tmp_path / "loss.png", "the Fetch tasks")
-    assert plotted[0] == ([500, 1000, 1500, 2000], [0.05, 0.1, 0.15, 0.2])
+    _plot_losses(record, 2, tmp_path / "loss.png", "the Fetch tasks")
+    assert plotted == [([2, 4], [0.375, 1.875]), ([2, 4], [0.5, 0.5])]
     assert (tmp_path / "loss.png").stat().st_size > 0
+
+
+def test_lerobot_eval_runs_into_its_directory_and_resumes_only_when_asked(tmp_path, monkeypatch):
+    """The one lerobot-eval of the quickstart and the benchmarks: the checkpoint on the CPU with the caller's flags,
+    its log beside its output; a finished evaluation is read again where the caller resumes, else run afresh."""
+    runs = []
+
+    def lerobot_eval(cmd, log):
+        runs.append((cmd, log))
+        out = Path(cmd[-1].removeprefix("--output_dir="))
+        out.mkdir(parents=True)
+        per_task = [{"task_group": "push", "task_id": 1, "metrics": {"successes": [0]}},
+                    {"task_group": "push", "task_id": 0, "metrics": {"successes": [1, 0]}},
+                    {"task_group": "reach", "task_id": 0, "metrics": {"successes": [1]}}]
+        per_group = {"push": {"pc_success": 100 / 3}, "reach": {"pc_success": 100.0}}
+        (out / "eval_info.json").write_text(json.dumps({"per_task": per_task, "per_group": per_group,
+                                                        "overall": {"eval_s": 12.5}}))
+
+    monkeypatch.setattr(evaluation, "run_cli", lerobot_eval)
+    out = tmp_path / "eval" / "trained"
+    got = evaluation.lerobot_eval(tmp_path / "ckpt", ["--seed=1000"], out)
+    assert runs == [([str(BIN / "lerobot-eval"), f"--policy.path={tmp_path / 'ckpt'}", "--policy.device=cpu",
+                      "--seed=1000", f"--output_dir={out}"], tmp_path / "eval" / "trained.log")]
+    assert got == evaluation.Evaluation({"push": 100 / 3, "reach": 100.0},
+                                        {"push": [True, False, False], "reach": [True]}, 12.5)
+    assert evaluation.lerobot_eval(tmp_path / "ckpt", ["--seed=1000"], out, resume=True) == got and len(runs) == 1
+    (out / "stale.mp4").write_bytes(b"")
+    assert evaluation.lerobot_eval(tmp_path / "ckpt", ["--seed=1000"], out) == got and len(runs) == 2
+    assert not (out / "stale.mp4").exists()
+
+
+@pytest.mark.slow  # an interpreter importing LeRobot: ~20 s of CPU
+def test_lerobot_train_lists_every_policy_field_in_its_help():
+    """argparse formats each field's comment as its help, where a bare `%` (a comment's "3% of 60k") is a format
+    code that crashes `--help`."""
+    out = subprocess.run([str(BIN / "lerobot-train"), "--policy.type=jepa_wam", "--help"], capture_output=True,
+                         text=True, timeout=300, env=os.environ | {"HF_HUB_OFFLINE": "1"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "--policy.scheduler_warmup_steps" in out.stdout and "--policy.loss_log" in out.stdout

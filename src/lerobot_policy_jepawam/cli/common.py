@@ -1,10 +1,12 @@
 """What every `jepawam-*` CLI shares: LeRobot's command line (`--a.b=c`, `--help` listing the config's fields and
 their comments, a bare `--name` for a bool `switch()`), a start without LeRobot's torchcodec notice, and bad input
-reported in one line."""
+reported in one line; and, for those that run LeRobot's own CLIs (the quickstart, the benchmarks), `run_cli`."""
 
 import argparse
 import dataclasses
 import logging
+import re
+import subprocess
 import sys
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -19,6 +21,7 @@ from lerobot.utils.utils import has_method
 from lerobot_policy_jepawam.flags import switch as switch  # the CLIs' configs take it from here with the rest
 
 T = TypeVar("T")
+BIN = Path(sys.executable).parent  # LeRobot's CLIs and ours, installed beside this interpreter
 
 # Where FFmpeg's shared libraries are missing, LeRobot logs torchcodec's failed loads (a traceback per FFmpeg
 # version) whenever it picks a default video decoder, the `--help` of a config with a dataset included, and then
@@ -100,3 +103,35 @@ def parse(config_class: type[T], args: list[str] | None = None) -> T:
         return draccus.parse(config_class, args=args, exit_on_error=False)
     except (argparse.ArgumentError, draccus.utils.DraccusException, ValueError) as err:
         fail(_error_message(err, config_class, args))
+
+
+# A record of LeRobot's logging (`init_logging`'s format), possibly behind a progress bar on the same line.
+LOG_RECORD = re.compile(r"(INFO|WARNING|ERROR|CRITICAL) \d{4}-\d\d-\d\d [\d:]+ \S+:\d+ (.*)")
+PROGRESS = re.compile(r"step:\d|pc_success|Feature cache")
+EXPECTED = re.compile(r"Using CPU, this will be slow")  # the quickstart runs on the CPU by design
+
+
+def _shown(line: str) -> str | None:
+    """What a CLI's output line shows on the terminal: LeRobot's own progress records and every warning or error
+    record it logs; the libraries' prints, warnings and progress bars stay in the log."""
+    record = LOG_RECORD.search(line)
+    if record and ((record[1] == "INFO" and PROGRESS.search(record[2]))
+                   or (record[1] != "INFO" and not EXPECTED.search(record[2]))):
+        return record[0].rstrip()[:240]
+    return None
+
+
+def run_cli(cmd: list[str], log: Path) -> str:
+    """Run a CLI, echo its progress and keep all its output in `log`; a failure shows the output's last lines."""
+    print("$", " ".join(cmd), flush=True)
+    lines = []
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1) as proc, \
+            log.open("w") as sink:
+        for line in proc.stdout:
+            sink.write(line)
+            lines.append(line)
+            if shown := _shown(line):
+                print("  " + shown, flush=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"command failed ({proc.returncode}); see {log}:\n{''.join(lines[-40:])}")
+    return "".join(lines)

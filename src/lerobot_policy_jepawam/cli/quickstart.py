@@ -11,26 +11,26 @@ on MetaWorld random) and a random Qwen (`lerobot_policy_jepawam.testing.tiny`), 
 (`--policy.preset=tiny`).
 
 Writes to --output_dir: results.json (per-task success, trained vs untrained), training_loss.png (action
-and transition losses), rollout_<task>.mp4, and the logs, datasets and checkpoints behind them.
+and transition losses, from the policy's record of every step, train/losses.jsonl), rollout_<task>.mp4, and the
+logs, datasets and checkpoints behind them.
 """
 
 import json
-import re
 import shutil
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from lerobot_policy_jepawam.cli.common import fail, parse, saved_figure, switch
+from lerobot_policy_jepawam.cli.common import BIN, fail, parse, run_cli, saved_figure, switch
+from lerobot_policy_jepawam.cli.evaluation import lerobot_eval
 from lerobot_policy_jepawam.sim.config import split_tasks
 from lerobot_policy_jepawam.sim.demos import episodes_per_task, record, record_metaworld, video_backend
 from lerobot_policy_jepawam.sim.tasks import TASK_NAMES, TASKS
 
 EVAL_SEED = 1000
-BIN = Path(sys.executable).parent
+LOSS_LOG = "losses.jsonl"  # the policy's `loss_log`, in lerobot-train's --output_dir
 QWEN_DIR, VJEPA_FILE = "qwen", "vjepa2_1_tiny.pt"  # under <output_dir>/backbones
 # The stand-in V-JEPA pretrained by `jepawam-pretrain-encoder` on the Fetch tasks' frames (docs/results.md says how).
 PRETRAINED_ENCODER = Path(__file__).parents[1] / "assets" / "vjepa2_1_fetch_96.pt"
@@ -132,40 +132,9 @@ class QuickstartConfig:
 SMOKE = ["--num_episodes=2", "--steps=3", "--batch_size=4", "--eval_episodes=2"]
 
 
-# A record of LeRobot's logging (`init_logging`'s format), possibly behind a progress bar on the same line.
-LOG_RECORD = re.compile(r"(INFO|WARNING|ERROR|CRITICAL) \d{4}-\d\d-\d\d [\d:]+ \S+:\d+ (.*)")
-PROGRESS = re.compile(r"step:\d|pc_success|Feature cache")
-EXPECTED = re.compile(r"Using CPU, this will be slow")  # the quickstart runs on the CPU by design
-
-
-def _shown(line: str) -> str | None:
-    """What a CLI's output line shows on the terminal: LeRobot's own progress records and every warning or error
-    record it logs; the libraries' prints, warnings and progress bars stay in the log."""
-    record = LOG_RECORD.search(line)
-    if record and ((record[1] == "INFO" and PROGRESS.search(record[2]))
-                   or (record[1] != "INFO" and not EXPECTED.search(record[2]))):
-        return record[0].rstrip()[:240]
-    return None
-
-
-def run_cli(cmd: list[str], log: Path) -> str:
-    """Run a CLI, echo its progress and keep all its output in `log`; a failure shows the output's last lines."""
-    print("$", " ".join(cmd), flush=True)
-    lines = []
-    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1) as proc, \
-            log.open("w") as sink:
-        for line in proc.stdout:
-            sink.write(line)
-            lines.append(line)
-            if shown := _shown(line):
-                print("  " + shown, flush=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"command failed ({proc.returncode}); see {log}:\n{''.join(lines[-40:])}")
-    return "".join(lines)
-
-
 # The policy flags the quickstart sets itself; any other `--policy.<field>` passes through.
-OWN_FLAGS = ("type", "preset", "qwen_model", "vjepa_checkpoint", "device", "push_to_hub", "feature_cache")
+OWN_FLAGS = ("type", "preset", "qwen_model", "vjepa_checkpoint", "device", "push_to_hub", "feature_cache",
+             "loss_log")
 
 
 def jepa_wam_flags(backbones: Path, more: list[str]) -> list[str]:
@@ -249,29 +218,32 @@ def _write_untrained(out: Path, trained: Path, repo_id: str, data: Path, seed: i
 
 
 def _evaluate(name: str, checkpoint: Path, cfg: QuickstartConfig) -> dict[str, float]:
-    out = cfg.output_dir
-    eval_dir = out / f"eval_{name}"
-    run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
-             "--policy.deploy_only=true", *eval_env_flags(cfg.benchmark, cfg.tasks),
-             f"--eval.n_episodes={cfg.eval_episodes}", f"--eval.batch_size={min(cfg.eval_episodes, 10)}",
-             f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}", f"--job_name=quickstart_{name}"],
-            out / f"eval_{name}.log")
-    info = json.loads((eval_dir / "eval_info.json").read_text())
-    return {task: info["per_group"][task]["pc_success"] for task in split_tasks(cfg.tasks)}
+    got = lerobot_eval(checkpoint, ["--policy.deploy_only=true", *eval_env_flags(cfg.benchmark, cfg.tasks),
+                                    f"--eval.n_episodes={cfg.eval_episodes}",
+                                    f"--eval.batch_size={min(cfg.eval_episodes, 10)}", f"--seed={EVAL_SEED}",
+                                    f"--job_name=quickstart_{name}"], cfg.output_dir / f"eval_{name}")
+    return {task: got.pc_success[task] for task in split_tasks(cfg.tasks)}
 
 
-def logged_losses(log: str, log_freq: int) -> tuple[list[int], dict[str, list[float]]]:
-    """The steps of a lerobot-train log's records and each loss term's value at them (`loss`, and jepa_wam's
-    `action_loss` and `transition_loss`). The n-th record is step n * log_freq: its own "step:1K" is rounded to
-    thousands."""
-    records = [dict((name, float(value)) for name, value in re.findall(r"\b((?:\w+_)?loss):([0-9.]+)", m[0]))
-               for m in re.finditer(r"step:\S+ .*? loss:[0-9.]+.*", log)]
-    steps = [(n + 1) * log_freq for n in range(len(records))]
-    return steps, {name: [record[name] for record in records] for name in records[0]} if records else {}
+def recorded_losses(record: Path, window: int = 1) -> tuple[list[int], dict[str, list[float]]]:
+    """A `--policy.loss_log` record's loss terms (jepa_wam's `loss`, `action_loss`, `transition_loss`), each the
+    mean of `window` steps placed at the last, as lerobot-train's `--log_freq=window` logs them -> the steps and each
+    term's values. A step recorded twice (by a resumed run) counts by its last line."""
+    by_step = {}
+    for line in record.read_text().splitlines():
+        entry = json.loads(line)
+        by_step[entry.pop("step")] = entry
+    names = [name for name, value in next(iter(by_step.values()), {}).items() if isinstance(value, int | float)]
+    windows: dict[int, list[dict]] = {}
+    for step in sorted(by_step):
+        windows.setdefault((step - 1) // window + 1, []).append(by_step[step])
+    ends = [n for n, entries in windows.items() if len(entries) == window]  # lerobot-train logs no part window
+    return [n * window for n in ends], {name: [sum(e[name] for e in windows[n]) / window for n in ends]
+                                        for name in names}
 
 
-def _plot_losses(log: str, log_freq: int, path: Path, benchmark: str) -> None:
-    steps, terms = logged_losses(log, log_freq)
+def _plot_losses(record: Path, log_freq: int, path: Path, benchmark: str) -> None:
+    steps, terms = recorded_losses(record, log_freq)
     if not steps:
         return
     with saved_figure(path, figsize=(6, 3.5)) as (_, ax):
@@ -323,17 +295,18 @@ def log_freq(steps: int) -> int:
 
 
 def cache_and_train(out: Path, backbones: Path, policy_flags: list[str], repo_id: str, data: Path, steps: int,
-                    batch_size: int, seed: int) -> str:
+                    batch_size: int, seed: int) -> Path:
     """jepawam-cache, then lerobot-train on its features, of the dataset at `data` into `out` (features/, train/ and
-    their logs) -> the training log."""
+    their logs) -> the policy's record of each step's losses."""
     # The frozen encoder runs once per frame here instead of twice per sample on every training step.
-    features, dataset = out / "features", dataset_flags(repo_id, data)
+    features, train, dataset = out / "features", out / "train", dataset_flags(repo_id, data)
     run_cli([str(BIN / "jepawam-cache"), *jepa_wam_flags(backbones, policy_flags), *dataset,
              f"--cache_dir={features}", "--batch_size=64", "--num_workers=1"], out / "cache.log")
-    return run_cli([str(BIN / "lerobot-train"), *jepa_wam_flags(backbones, policy_flags), *dataset,
-                    f"--policy.feature_cache={features}", f"--steps={steps}", f"--batch_size={batch_size}",
-                    f"--save_freq={steps}", f"--log_freq={log_freq(steps)}", "--num_workers=1", f"--seed={seed}",
-                    "--wandb.enable=false", f"--output_dir={out / 'train'}"], out / "train.log")
+    run_cli([str(BIN / "lerobot-train"), *jepa_wam_flags(backbones, policy_flags), *dataset,
+             f"--policy.feature_cache={features}", f"--policy.loss_log={train / LOSS_LOG}", f"--steps={steps}",
+             f"--batch_size={batch_size}", f"--save_freq={steps}", f"--log_freq={log_freq(steps)}", "--num_workers=1",
+             f"--seed={seed}", "--wandb.enable=false", f"--output_dir={train}"], out / "train.log")
+    return train / LOSS_LOG
 
 
 def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
@@ -343,8 +316,8 @@ def run(cfg: QuickstartConfig, policy_flags: list[str]) -> dict:
     policy_flags = [*bench.policy_flags, *policy_flags]
     expert = record_demos(cfg, data)
 
-    log = cache_and_train(out, backbones, policy_flags, bench.repo_id, data, cfg.steps, cfg.batch_size, cfg.seed)
-    _plot_losses(log, log_freq(cfg.steps), out / "training_loss.png", bench.name)
+    losses = cache_and_train(out, backbones, policy_flags, bench.repo_id, data, cfg.steps, cfg.batch_size, cfg.seed)
+    _plot_losses(losses, log_freq(cfg.steps), out / "training_loss.png", bench.name)
     trained = out / "train" / "checkpoints" / "last" / "pretrained_model"
     untrained = _write_untrained(out / "untrained" / "pretrained_model", trained, bench.repo_id, data, cfg.seed)
 

@@ -40,6 +40,10 @@ class PI05JepaConfig(PI05Config):
 
     # A `jepawam-cache` directory of the teacher's targets for the training dataset; unset runs the teacher.
     feature_cache: str | None = None
+    # A JSON-lines file lerobot-train appends each optimizer step's losses to (rank 0's batch), a line a step:
+    # {"step": N, "loss": ..., and each term `forward` logs}; unset writes nothing. Saved with the config, so a
+    # resumed run appends to it: a step written twice counts by its last line.
+    loss_log: str | None = None
 
     # L = L_flow + λ(step) L_wm, λ rising linearly from 0 to `wm_loss_weight` over `wm_warmup_steps` optimizer steps.
     wm_loss_weight: float = 0.1

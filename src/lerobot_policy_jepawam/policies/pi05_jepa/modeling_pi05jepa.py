@@ -236,9 +236,7 @@ class PI05JepaPolicy(JepaPolicyMixin, PI05Policy):
             "wm_weight": weight,
             "loss": per_sample.mean().item(),
         }
-        if reduction == "none":
-            return per_sample, loss_dict
-        return per_sample.mean(), loss_dict
+        return self.logged(per_sample if reduction == "none" else per_sample.mean(), loss_dict)
 
     def _validate_peft_config(self, peft_config) -> None:
         # pi05's default LoRA targets only the action expert, which L_wm never reaches, and PEFT freezes the
