@@ -2,7 +2,7 @@ import copy
 
 import pytest
 import torch
-from helpers import CAMERAS, make_batch, observation
+from helpers import CAMERAS, STATE_DIM, make_batch, observation
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_jepawam.models.predictor import build_prompt
@@ -417,3 +417,15 @@ def test_deploy_only_without_lora_is_bit_exact_with_the_trainable_policy(make_co
     obs, noise = observation(make_batch()), torch.randn(2, 4, 4)
     assert torch.equal(deployed.eval().predict_action_chunk(obs, noise=noise),
                        trainable.predict_action_chunk(obs, noise=noise))
+
+
+def test_the_frame_split_takes_either_spelling_of_a_camera_and_leaves_other_keys():
+    """LeRobot's MetaWorld names its one camera `observation.image`, other datasets `observation.images.<name>`."""
+    frames = torch.rand(2, 2, 3, 8, 8)
+    for camera in ("observation.image", "observation.images.front"):
+        batch = {camera: frames, OBS_STATE: torch.rand(2, 2, STATE_DIM), "action": torch.rand(2, 4, 4)}
+        split = split_future_frames(batch, [camera])
+        assert torch.equal(split[camera], frames[:, 0]) and torch.equal(split[camera + ".future"], frames[:, 1])
+        assert torch.equal(split[OBS_STATE], batch[OBS_STATE][:, 0]) and split["action"] is batch["action"]
+    at_deployment = {"observation.image": frames[:, 0], OBS_STATE: torch.rand(2, STATE_DIM)}
+    assert split_future_frames(at_deployment, ["observation.image"]) is at_deployment

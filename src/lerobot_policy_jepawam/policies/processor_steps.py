@@ -14,7 +14,7 @@ import torch
 from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor import ObservationProcessorStep, ProcessorStep, ProcessorStepRegistry
-from lerobot.utils.constants import OBS_IMAGES, OBS_PREFIX, OBS_STATE
+from lerobot.utils.constants import OBS_IMAGE, OBS_PREFIX, OBS_STATE
 
 FUTURE_SUFFIX = ".future"
 
@@ -36,7 +36,8 @@ def split_future_frames(observation: dict[str, Any], cameras: list[str] | None) 
     """(B, 2, ...) observations -> frame t under the same keys, and frame t+δ of `cameras` (None: every camera)
     under `<camera>.future`; keys other than `observation.*` pass unchanged. Observations without a time axis,
     (B, 3, H, W) images, are returned unchanged."""
-    images = {k: v for k, v in observation.items() if k.startswith(OBS_IMAGES) and torch.is_tensor(v)}
+    # OBS_IMAGE prefixes both LeRobot's camera spellings: `observation.image` (MetaWorld) and `observation.images.*`.
+    images = {k: v for k, v in observation.items() if k.startswith(OBS_IMAGE) and torch.is_tensor(v)}
     if not any(image.ndim == 5 for image in images.values()):
         return observation
     cameras = list(images) if cameras is None else cameras

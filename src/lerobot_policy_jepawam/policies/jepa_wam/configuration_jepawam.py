@@ -221,7 +221,7 @@ class JepaWamConfig(PreTrainedConfig):
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 0.0
     optimizer_grad_clip_norm: float = 1.0
-    scheduler_warmup_steps: int = 1_800  # 3% of 60k; lerobot rescales both for shorter runs
+    scheduler_warmup_steps: int = 1_800  # 3 percent of 60k; lerobot rescales both for shorter runs
     scheduler_decay_steps: int = 60_000
     scheduler_decay_lr: float = 1e-5
 
