@@ -1,5 +1,5 @@
 """What every `jepawam-*` CLI shares: LeRobot's command line (`--a.b=c`, `--help` listing the config's fields and
-their comments, a bare `--name` for a bool `switch()`), a start without LeRobot's torchcodec notice, and bad input
+their comments, a bare `--name` for a bool `flags.switch()`), a start without LeRobot's torchcodec notice, and bad input
 reported in one line; and, for those that run LeRobot's own CLIs (the quickstart, the benchmarks), `run_cli`."""
 
 import argparse
@@ -17,8 +17,6 @@ import draccus
 from lerobot.configs import parser
 from lerobot.utils.import_utils import register_third_party_plugins
 from lerobot.utils.utils import has_method
-
-from lerobot_policy_jepawam.flags import switch as switch  # the CLIs' configs take it from here with the rest
 
 T = TypeVar("T")
 BIN = Path(sys.executable).parent  # LeRobot's CLIs and ours, installed beside this interpreter

@@ -27,8 +27,9 @@ from pathlib import Path
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 
-from lerobot_policy_jepawam.cli.common import fail, parse, switch
+from lerobot_policy_jepawam.cli.common import fail, parse
 from lerobot_policy_jepawam.compat import flag_spellings
+from lerobot_policy_jepawam.flags import switch
 from lerobot_policy_jepawam.sim.config import JepaWamFetchEnvConfig, split_tasks
 from lerobot_policy_jepawam.sim.demos import episodes_per_task, record, record_metaworld
 from lerobot_policy_jepawam.sim.tasks import TASK_NAMES

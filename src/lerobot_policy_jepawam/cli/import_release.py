@@ -13,7 +13,8 @@ from pathlib import Path
 
 from lerobot.utils.utils import init_logging
 
-from lerobot_policy_jepawam.cli.common import fail, parse, switch
+from lerobot_policy_jepawam.cli.common import fail, parse
+from lerobot_policy_jepawam.flags import switch
 from lerobot_policy_jepawam.release.importer import import_release
 
 logger = logging.getLogger(__name__)

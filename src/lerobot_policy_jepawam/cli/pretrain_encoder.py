@@ -16,8 +16,9 @@ from pathlib import Path
 
 import torch
 
-from lerobot_policy_jepawam.cli.common import parse, saved_figure, switch
+from lerobot_policy_jepawam.cli.common import parse, saved_figure
 from lerobot_policy_jepawam.data.files import write_atomically
+from lerobot_policy_jepawam.flags import switch
 from lerobot_policy_jepawam.models.pretraining import Pretrainer, clip_pair
 from lerobot_policy_jepawam.models.vjepa import VJEPA_PRESETS, load_checkpoint_file
 

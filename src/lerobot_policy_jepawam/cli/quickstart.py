@@ -23,8 +23,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from lerobot_policy_jepawam.cli.common import BIN, fail, parse, run_cli, saved_figure, switch
+from lerobot_policy_jepawam.cli.common import BIN, fail, parse, run_cli, saved_figure
 from lerobot_policy_jepawam.cli.evaluation import lerobot_eval
+from lerobot_policy_jepawam.flags import switch
 from lerobot_policy_jepawam.sim.config import split_tasks
 from lerobot_policy_jepawam.sim.demos import episodes_per_task, record, record_metaworld, video_backend
 from lerobot_policy_jepawam.sim.tasks import TASK_NAMES, TASKS
