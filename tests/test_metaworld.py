@@ -150,6 +150,22 @@ def test_the_fast_render_keeps_lerobots_view():
     assert ours["small"].shape == (128, 128, 3) and diff.mean() < 4, diff.mean()
 
 
+def test_the_fast_render_draws_no_reflection_and_multisamples_as_asked():
+    """Reflections are off (no corner2 view shows one: benchmarks/metaworld_frames.py); without multisampling the
+    frame is the same scene with aliased edges, a pixel's mean change a few levels, not another view."""
+    import mujoco
+
+    config = JepaWamMetaworldEnvConfig(task="push-v3")
+    env = config.create_envs(n_envs=1)["push-v3"][0]
+    viewer = env.envs[0]._env.mujoco_renderer._get_viewer("rgb_array")
+    assert not viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] and viewer.con.offSamples > 0
+    env.close()
+    smooth = _frames(config)[0].astype(np.int16)
+    aliased = _frames(JepaWamMetaworldEnvConfig(task="push-v3", multisample=False))[0]
+    change = np.abs(smooth - aliased).mean()
+    assert 0 < change < 5, change
+
+
 def test_env_config_is_lerobots_with_render_settings_only():
     import draccus
     from lerobot.envs.configs import EnvConfig

@@ -2,13 +2,21 @@
 
 All but the render is LeRobot's: its `MetaworldEnv` class built by its own factory (`create_metaworld_envs`), so
 the same tasks and difficulty groups, instruction texts, reset seeds, 500-step episodes that end on success, and
-the `corner2` camera where LeRobot moves it, flipped as LeRobot flips it. Two settings of MetaWorld's MuJoCo
+the `corner2` camera where LeRobot moves it, flipped as LeRobot flips it. Three settings of MetaWorld's MuJoCo
 renderer are added; they change the pixels, not the view:
 
 - `image_size`: the frame's side. LeRobot's env renders 480 x 480 whatever its `observation_width` says.
 - `shadow_size`: the shadow map's side in texels (`vis.quality.shadowsize`); MetaWorld's own is 4096, 0 casts no
   shadows. The shadow map, not the frame size, is what a software renderer pays for: a push-v3 frame costs
   115-160 ms at LeRobot's settings, 104 ms at 128 px with the 4096 map and 28 ms at 128 px without shadows.
+- `multisample`: MuJoCo's 4x multisampling of the offscreen frame (`vis.quality.offsamples`), LeRobot's; off, the
+  edges alias and a software renderer draws a third faster (docs/benchmarks.md measures both).
+
+Beside them, one cost that changes no pixel is dropped: MuJoCo draws the scene a second time for MetaWorld's four
+reflective materials unless reflections are off (`mjRND_REFLECTION`), and no task's `corner2` view shows one, so
+they are off. `benchmarks/metaworld_frames.py` checks it frame for frame on all fifty v3 tasks, at 128 px without
+shadows and at LeRobot's 480 px with its shadow map, where the frames are then LeRobot's bit for bit
+(docs/benchmarks.md).
 
     lerobot-eval --env.type=jepawam_metaworld --env.task=reach-v3,push-v3 --policy.path=CHECKPOINT
 
@@ -56,6 +64,8 @@ class JepaWamMetaworldEnvConfig(MetaworldEnvConfig):
     image_size: int = 128
     # The shadow map's side in texels (LeRobot's env: MetaWorld's 4096); 0 casts no shadows.
     shadow_size: int = 0
+    # MuJoCo's multisampling of the frame (LeRobot's env: on); off aliases the edges and renders faster.
+    multisample: bool = True
 
     def __post_init__(self):
         super().__post_init__()
@@ -73,12 +83,19 @@ class JepaWamMetaworldEnvConfig(MetaworldEnvConfig):
 
     def set_render(self, env):
         """LeRobot's `MetaworldEnv` -> the same env, rendering at this config's settings from its first frame on."""
+        import mujoco  # after `headless()`: MuJoCo reads its GL backend when imported
+
         env._ensure_env()  # LeRobot builds MetaWorld's env on first use; the renderer reads these when it starts
         model, renderer = env._env.model, env._env.mujoco_renderer
         renderer.width = renderer.height = self.image_size
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.image_size)
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.image_size)
         model.vis.quality.shadowsize = self.shadow_size
+        if not self.multisample:
+            model.vis.quality.offsamples = 0
+        # The renderer's GL context, made now so that it reads the settings above; its scene keeps the flag.
+        scene = renderer._get_viewer(env._env.render_mode).scn
+        scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         return env
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
