@@ -2,7 +2,7 @@
 
 Fetch's block, from demonstrations with the privileged state:
 
-    jepawam-demos --env.task=push --num_episodes=300 --env.image_size=96 --no-video --env.privileged_state \\
+    jepawam-demos --env.task=push --num_episodes=300 --env.image_size=96 --video=false --env.privileged_state \\
         --seed=1 --root=DIR
     jepawam-cache <the quickstart's --policy.* flags> --dataset.repo_id=local/jepawam_fetch --dataset.root=DIR \\
         --cache_dir=FEATURES          # once per encoder

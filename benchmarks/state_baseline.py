@@ -1,6 +1,6 @@
 """What a state-only regressor does with the privileged state, under LeRobot 0.6.1's statistics and under ours.
 
-    jepawam-demos --env.task=push --num_episodes=300 --env.image_size=16 --no-video --env.privileged_state --root=DIR
+    jepawam-demos --env.task=push --num_episodes=300 --env.image_size=16 --video=false --env.privileged_state --root=DIR
     PYTHONPATH=src python -m benchmarks.state_baseline --root=DIR --episodes=30   # --task=pick_place likewise
 
 A 2-layer MLP (256 wide, Adam, 3,000 steps of 256 frames) maps the normalised 16-D state (the block's and the
