@@ -18,7 +18,7 @@ from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_policy_jepawam.cli.common import parse
 from lerobot_policy_jepawam.data.feature_cache import CachePlan, build
-from lerobot_policy_jepawam.policies.processor_steps import future_key
+from lerobot_policy_jepawam.policies.processor_steps import stacked_frames
 
 # Named, not written inline: draccus takes `--help` text from a field's comment only where its annotation has no quotes.
 FeatureDtype = Literal["float16", "bfloat16"]  # feature_cache.DTYPES
@@ -36,11 +36,7 @@ def frame_batches(dataset, preprocessor, plan: CachePlan, batch_size: int, num_w
                 if batch[key].dtype == torch.uint8:  # as lerobot-train converts them
                     batch[key] = batch[key].to(torch.float32) / 255.0
             index = batch["index"].clone()
-            batch = preprocessor(batch)
-            current = torch.stack([batch[camera] for camera in plan.camera_keys], 1)
-            future = (torch.stack([batch[future_key(camera)] for camera in plan.camera_keys], 1)
-                      if "target" in plan.contents else None)
-            yield index, current, future
+            yield index, *stacked_frames(preprocessor(batch), plan.camera_keys, "target" in plan.contents)
 
     return frames
 

@@ -15,6 +15,7 @@ from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor import ObservationProcessorStep, ProcessorStep, ProcessorStepRegistry
 from lerobot.utils.constants import OBS_IMAGE, OBS_PREFIX, OBS_STATE
+from torch import Tensor
 
 FUTURE_SUFFIX = ".future"
 
@@ -57,6 +58,12 @@ def split_future_frames(observation: dict[str, Any], cameras: list[str] | None) 
     for camera in cameras:
         split[future_key(camera)] = observation[camera][:, 1]
     return split
+
+
+def stacked_frames(batch: dict[str, Tensor], cameras: list[str], future: bool = True) -> tuple[Tensor, Tensor | None]:
+    """A split batch's `cameras` in order -> frames t (B, V, 3, H, W) and, with `future`, frames t+δ."""
+    current = torch.stack([batch[camera] for camera in cameras], 1)
+    return current, torch.stack([batch[future_key(camera)] for camera in cameras], 1) if future else None
 
 
 @ProcessorStepRegistry.register(name="jepawam_split_future_frames")

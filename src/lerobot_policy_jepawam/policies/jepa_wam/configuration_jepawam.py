@@ -287,18 +287,17 @@ class JepaWamConfig(PreTrainedConfig):
         from lerobot_policy_jepawam.data.files import read_checkpoint_part
         from lerobot_policy_jepawam.models.vjepa import build_encoder, load_pretrained
 
+        if encoder is None:
+            encoder = build_encoder(self.vjepa_preset, self.vjepa_numerics)
+            if self.pretrained_path:
+                encoder.load_state_dict(read_checkpoint_part(self.pretrained_path, CHECKPOINT_ENCODER), strict=True)
+            elif self.vjepa_checkpoint:
+                load_pretrained(encoder, self.vjepa_checkpoint, self.vjepa_allow_pickle)
+            else:
+                raise ValueError("`--policy.vjepa_checkpoint` is unset: a random encoder is drawn anew by every "
+                                 "policy, so features cached from one could never be used. Pass the V-JEPA checkpoint "
+                                 "or `--policy.path`.")
         contents = CONTENTS if self.transition_loss_weight > 0 else ("current",)
-        if encoder is not None:
-            return CachePlan(encoder, list(self.camera_keys), contents, self.future_offset, self.transition_target)
-        encoder = build_encoder(self.vjepa_preset, self.vjepa_numerics)
-        if self.pretrained_path:
-            encoder.load_state_dict(read_checkpoint_part(self.pretrained_path, CHECKPOINT_ENCODER), strict=True)
-        elif self.vjepa_checkpoint:
-            load_pretrained(encoder, self.vjepa_checkpoint, self.vjepa_allow_pickle)
-        else:
-            raise ValueError("`--policy.vjepa_checkpoint` is unset: a random encoder is drawn anew by every policy, so "
-                             "features cached from one could never be used. Pass the V-JEPA checkpoint or "
-                             "`--policy.path`.")
         return CachePlan(encoder, list(self.camera_keys), contents, self.future_offset, self.transition_target)
 
     @property

@@ -32,7 +32,7 @@ from lerobot_policy_jepawam.models.transition_head import patch_cosine_distance
 from lerobot_policy_jepawam.models.vjepa import MLP, VJEPA_PRESETS, VJEPAEncoder, build_encoder, load_pretrained
 from lerobot_policy_jepawam.policies.common import JepaPolicyMixin
 from lerobot_policy_jepawam.policies.pi05_jepa.configuration_pi05jepa import PI05JepaConfig
-from lerobot_policy_jepawam.policies.processor_steps import future_key
+from lerobot_policy_jepawam.policies.processor_steps import future_key, stacked_frames
 
 logger = logging.getLogger(__name__)
 
@@ -196,8 +196,7 @@ class PI05JepaPolicy(JepaPolicyMixin, PI05Policy):
                            "(`make_pi05_jepa_pre_post_processors`) splits off the dataset's [t, t+δ] frames. "
                            "Processors loaded from a plain pi05 checkpoint lack that step: see the README section "
                            "on fine-tuning from pi05_base.")
-        current = torch.stack([batch[cam] for cam in cameras], dim=1)
-        future = torch.stack([batch[future_key(cam)] for cam in cameras], dim=1)
+        current, future = stacked_frames(batch, cameras)
         return joint_target(self.teacher(current.device), current, future)
 
     def _cached_target(self, batch: dict[str, Tensor]) -> Tensor:
