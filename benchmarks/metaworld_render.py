@@ -15,15 +15,17 @@ command resumes, on a new machine too once `python -m benchmarks.metaworld_mt10`
 
 `--render=480x0` (a frame side and a shadow-map side, through `--env.type=jepawam_metaworld`) evaluates one of the
 stock render's two differences at a time instead: 480 px without shadows, or 128x4096 the fast frame with
-MetaWorld's shadow map.
+MetaWorld's shadow map. `--render=128x0-aliased` is the fast render without MuJoCo's multisampling
+(`--env.multisample=false`), what decides that setting's default.
 """
 
 import argparse
 from pathlib import Path
 
 from lerobot_policy_jepawam.cli.quickstart import EVAL_SEED
+from lerobot_policy_jepawam.cli.significance import mcnemar
 
-from .metaworld_mt10 import CHECKPOINT, RECORD, cell, digest, evaluated, mcnemar, read_record, write_record
+from .metaworld_mt10 import CHECKPOINT, RECORD, cell, digest, evaluated, read_record, write_record
 
 
 def first(successes: list[bool], episodes: int, what: str) -> list[bool]:
@@ -33,13 +35,16 @@ def first(successes: list[bool], episodes: int, what: str) -> list[bool]:
 
 
 def env_flags(render: str) -> list[str]:
-    """`stock` or SIZExSHADOW -> lerobot-eval's env flags for that render."""
+    """`stock` or SIZExSHADOW[-aliased] -> lerobot-eval's env flags for that render."""
     if render == "stock":
         return ["--env.type=metaworld"]
+    render, aliased = render.removesuffix("-aliased"), render.endswith("-aliased")
     size, _, shadow = render.partition("x")
     if not (size.isdigit() and shadow.isdigit()):
-        raise SystemExit(f"--render: {render!r} must be `stock` or SIZExSHADOW (e.g. 480x0, 128x4096)")
-    return ["--env.type=jepawam_metaworld", f"--env.image_size={size}", f"--env.shadow_size={shadow}"]
+        raise SystemExit(f"--render: {render!r} must be `stock` or SIZExSHADOW[-aliased] (e.g. 480x0, 128x4096, "
+                         "128x0-aliased)")
+    return ["--env.type=jepawam_metaworld", f"--env.image_size={size}", f"--env.shadow_size={shadow}",
+            f"--env.multisample={str(not aliased).lower()}"]
 
 
 def evaluate(checkpoint: Path, task: str, episodes: int, out: Path, render: str) -> dict:
@@ -57,7 +62,8 @@ def main() -> None:
     parser.add_argument("--record", type=Path, default=RECORD, help="the MT10 record, which the stock rows join")
     parser.add_argument("--tasks", default="reach-v3,drawer-open-v3,button-press-topdown-v3,window-open-v3")
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--render", default="stock", help="`stock` (LeRobot's --env.type=metaworld) or SIZExSHADOW")
+    parser.add_argument("--render", default="stock", help="`stock` (LeRobot's --env.type=metaworld) or "
+                        "SIZExSHADOW[-aliased]")
     args = parser.parse_args()
     env_flags(args.render)
     key = "stock" if args.render == "stock" else f"render_{args.render}"

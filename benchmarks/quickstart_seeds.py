@@ -18,9 +18,10 @@ import argparse
 import json
 from pathlib import Path
 
+from lerobot_policy_jepawam.cli.significance import mcnemar
 from lerobot_policy_jepawam.sim.config import split_tasks
 
-from .metaworld_mt10 import cell, digest, evaluated, mcnemar, read_record, write_record
+from .metaworld_mt10 import cell, digest, evaluated, read_record, write_record
 
 RECORD = Path(__file__).parents[1] / "docs" / "quickstart_episodes.json"
 CHECKPOINTS = {"untrained": "untrained/pretrained_model", "trained": "train/checkpoints/last/pretrained_model"}

@@ -21,8 +21,9 @@ import shutil
 from pathlib import Path
 
 from lerobot_policy_jepawam.cli.quickstart import cache_and_train
+from lerobot_policy_jepawam.cli.significance import mcnemar
 
-from .metaworld_mt10 import cell, digest, mcnemar, read_record, write_record
+from .metaworld_mt10 import cell, digest, read_record, write_record
 from .quickstart_seeds import CHECKPOINTS, RECORD, evaluate
 
 STOCK_ENV = ["--env.type=metaworld", "--eval.use_async_envs=true"]  # LeRobot's own env, unchanged

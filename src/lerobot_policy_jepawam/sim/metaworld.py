@@ -20,6 +20,9 @@ shadows and at LeRobot's 480 px with its shadow map, where the frames are then L
 
     lerobot-eval --env.type=jepawam_metaworld --env.task=reach-v3,push-v3 --policy.path=CHECKPOINT
 
+`perturbation` (off by default) applies one of LIBERO-Plus's seven robustness dimensions at level 1-5, on top of
+LeRobot's env (sim/metaworld_perturbations.py); demonstrations (`jepawam-demos`) are never perturbed.
+
 A policy trained on these frames also runs on LeRobot's stock env (`--env.type=metaworld`): jepa_wam resizes a frame
 of another size to the one it was trained on (`policies/jepa_wam/camera_frames.py`). It loses success there to the
 shadows it never saw (docs/metaworld.md), so train at the render you evaluate at.
@@ -33,8 +36,10 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 
 from lerobot_policy_jepawam.sim.rendering import headless
+from lerobot_policy_jepawam.sim.tasks import check_perturbation
 
 MT10 = "mt10"  # MetaWorld's standard ten tasks, a group beside LeRobot's difficulty groups
+METAWORLD_LEVELS = (1, 2, 3, 4, 5)  # the perturbations' severities (sim/metaworld_perturbations.py)
 
 
 def metaworld_tasks(spec: str) -> list[str]:
@@ -66,9 +71,13 @@ class JepaWamMetaworldEnvConfig(MetaworldEnvConfig):
     shadow_size: int = 0
     # MuJoCo's multisampling of the frame (LeRobot's env: on); off aliases the edges and renders faster.
     multisample: bool = True
+    # Robustness evaluation, off by default: one of sim/tasks.PERTURBATIONS at level 1-5.
+    perturbation: str | None = None
+    perturbation_level: int = 1
 
     def __post_init__(self):
         super().__post_init__()
+        check_perturbation(self.perturbation, self.perturbation_level, METAWORLD_LEVELS)
         if self.image_size < 1 or self.shadow_size < 0:
             raise ValueError(f"`env.image_size` must be positive and `env.shadow_size` 0 (no shadows) or more, got "
                              f"{self.image_size} and {self.shadow_size}")
@@ -98,6 +107,15 @@ class JepaWamMetaworldEnvConfig(MetaworldEnvConfig):
         scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         return env
 
+    def build(self, env):
+        """LeRobot's `MetaworldEnv` -> the env `lerobot-eval` steps: the same env rendering at this config's settings,
+        or, with `perturbation` set, that env perturbed (`MetaworldPerturbation`)."""
+        if self.perturbation is None:
+            return self.set_render(env)
+        from lerobot_policy_jepawam.sim.metaworld_perturbations import MetaworldPerturbation
+
+        return MetaworldPerturbation(env, self)
+
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         from lerobot.envs.metaworld import create_metaworld_envs
         from lerobot.envs.utils import _LazyAsyncVectorEnv
@@ -106,7 +124,7 @@ class JepaWamMetaworldEnvConfig(MetaworldEnvConfig):
 
         def vector_env(env_fns):
             # Each env is built and set where LeRobot's factory runs: in the worker process when asynchronous.
-            env_fns = [lambda make=make: self.set_render(make()) for make in env_fns]
+            env_fns = [lambda make=make: self.build(make()) for make in env_fns]
             # LeRobot's own choice of vector env (`_make_vec_env_cls`, `create_metaworld_envs`).
             if use_async_envs and n_envs > 1:
                 return _LazyAsyncVectorEnv(env_fns)

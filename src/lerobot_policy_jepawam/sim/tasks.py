@@ -20,7 +20,8 @@ ACTION_DIM = len(ACTION_NAMES)
 CAMERA_NAMES = ("front", "side")
 STATE_DIM = 10  # gripper position (3), finger joints (2), gripper velocity (3), finger velocities (2)
 PRIVILEGED_DIM = 6  # block position (3, zeros in reach) and target position (3): a diagnostic, off by default
-# LIBERO-Plus's dimensions, in its table's column order; each has severity levels 1-3 (sim/perturbations.py).
+# LIBERO-Plus's dimensions, in its table's column order; each has severity levels 1-3 on the Fetch tasks
+# (sim/perturbations.py), 1-5 on MetaWorld (sim/metaworld_perturbations.py).
 PERTURBATIONS = ("camera", "robot", "language", "light", "background", "noise", "layout")
 PERTURBATION_LEVELS = (1, 2, 3)
 
@@ -29,11 +30,12 @@ def state_dim(privileged_state: bool = False) -> int:
     return STATE_DIM + PRIVILEGED_DIM * privileged_state
 
 
-def check_perturbation(dimension: str | None, level: int) -> None:
+def check_perturbation(dimension: str | None, level: int, levels: tuple[int, ...] = PERTURBATION_LEVELS) -> None:
+    """`levels`: the env's own severities (these Fetch tasks' by default)."""
     if dimension is not None and dimension not in PERTURBATIONS:
         raise ValueError(f"unknown `env.perturbation` {dimension!r}: choose from {PERTURBATIONS} (or leave it unset)")
-    if level not in PERTURBATION_LEVELS:
-        raise ValueError(f"`env.perturbation_level` must be one of {PERTURBATION_LEVELS}, got {level!r}")
+    if level not in levels:
+        raise ValueError(f"`env.perturbation_level` must be one of {levels}, got {level!r}")
     if dimension is None and level != 1:
         raise ValueError("`env.perturbation_level` needs `env.perturbation` (e.g. --env.perturbation=light)")
 
