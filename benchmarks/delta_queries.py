@@ -5,7 +5,8 @@ own dataset and training run.
 
 Per sample: `LeRobotDataset.__getitem__` with the policy's action chunk, over the same 200 samples under each read,
 alternating, `--repeats` times; the images each read decodes are counted. Per training step: the quickstart's own
-`lerobot-train` (feature cache, batch 32, one DataLoader worker) for `--train_steps` steps under each read,
+`lerobot-train` (feature cache, batch 32, one DataLoader worker; its frames decoded, as before
+`data/camera_reads.py`, which leaves the column read no image to spare) for `--train_steps` steps under each read,
 alternating, `--repeats` times; a step is its logged update time plus its wait for data, averaged over the log
 windows after the first.
 """
@@ -36,13 +37,20 @@ from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
 from .spread import spread
 
 REPO_ID = BENCHMARKS["jepawam_fetch"].repo_id
-# lerobot-train keeping LeRobot's own read, for the "released" rows: the jepa_wam config installs nothing, so the
-# spawned DataLoader worker, which unpickles the reader as LeRobot pickles it, keeps LeRobot's read too.
-TRAIN_RELEASED = """from lerobot_policy_jepawam.compat import delta_queries
-delta_queries.install = lambda: None
-from lerobot.scripts.lerobot_train import main
-main()
-"""
+
+
+def lerobot_train_code(column_read: bool = True, camera_reads: bool = True) -> str | None:
+    """`python -c` code that runs lerobot-train with the plugin's own dataset reads switched off where asked; None:
+    both on, the console script. Without the column read the jepa_wam config installs nothing, so the spawned
+    DataLoader worker, which unpickles the reader as LeRobot pickles it, keeps LeRobot's read, and reads the cameras
+    too (`data/camera_reads.py` acts through that unpickling). Without `camera_reads` the policy marks nothing."""
+    lines = []
+    if not column_read:
+        lines += ["from lerobot_policy_jepawam.compat import delta_queries", "delta_queries.install = lambda: None"]
+    if not camera_reads:
+        lines += ["from lerobot_policy_jepawam.data import camera_reads",
+                  "camera_reads.read_no_cameras = lambda dataset_meta: None"]
+    return "\n".join([*lines, "from lerobot.scripts.lerobot_train import main", "main()"]) if lines else None
 
 
 def time_samples(dataset: LeRobotDataset, indices: list[int], query) -> tuple[float, float]:
@@ -56,6 +64,19 @@ def time_samples(dataset: LeRobotDataset, indices: list[int], query) -> tuple[fl
     return elapsed / len(indices) * 1e3, decode.call_count / len(indices)
 
 
+def lerobot_train_step_seconds(flags: list[str], code: str | None = None) -> float:
+    """Seconds per step of one lerobot-train run with `flags` (through `python -c code` where given): a step is its
+    logged update time plus its wait for data, averaged over the log windows after the first."""
+    command = [sys.executable, "-c", code, *flags] if code else [str(BIN / "lerobot-train"), *flags]
+    run = subprocess.run(command, capture_output=True, text=True)
+    if run.returncode:
+        raise SystemExit(f"{' '.join(command)}\n{run.stderr[-4000:]}")
+    windows = [float(u) + float(d) for u, d in re.findall(r"updt_s:([\d.]+) data_s:([\d.]+)", run.stderr)]
+    if len(windows) < 2:
+        raise SystemExit(f"{' '.join(command)} logged {len(windows)} windows (--log_freq); at least 2 are needed")
+    return statistics.mean(windows[1:])
+
+
 def train_step_seconds(quickstart: Path, steps: int, released: bool, workdir: Path) -> float:
     backbones = quickstart / "backbones"
     flags = ["--policy.type=jepa_wam", "--policy.preset=tiny", "--policy.device=cpu", "--policy.push_to_hub=false",
@@ -64,16 +85,8 @@ def train_step_seconds(quickstart: Path, steps: int, released: bool, workdir: Pa
              f"--policy.feature_cache={quickstart / 'features'}", f"--steps={steps}", "--batch_size=32",
              "--save_checkpoint=false", "--log_freq=25", "--num_workers=1", "--seed=1",
              "--wandb.enable=false", f"--output_dir={tempfile.mkdtemp(dir=workdir)}/train"]
-    command = ([sys.executable, "-c", TRAIN_RELEASED, *flags] if released
-               else [str(BIN / "lerobot-train"), *flags])
-    run = subprocess.run(command, capture_output=True, text=True)
-    if run.returncode:
-        raise SystemExit(f"{' '.join(command)}\n{run.stderr[-4000:]}")
-    log = run.stderr
-    windows = [float(u) + float(d) for u, d in re.findall(r"updt_s:([\d.]+) data_s:([\d.]+)", log)]
-    if len(windows) < 2:
-        raise SystemExit(f"--train_steps={steps} logs {len(windows)} windows of 25 steps; at least 2 are needed")
-    return statistics.mean(windows[1:])
+    # Both reads decode the cameras, as before `camera_reads`, which would spare the images either read decodes.
+    return lerobot_train_step_seconds(flags, lerobot_train_code(column_read=not released, camera_reads=False))
 
 
 def main(argv=None) -> None:

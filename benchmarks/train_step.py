@@ -34,19 +34,26 @@ SIZES = {
     "full": (256, 1, dict()),  # the paper's LIBERO model; LIBERO frames are 256 px
 }
 STATE_DIM, ACTION_DIM, FPS = 8, 7, 10
+REPO_ID = "local/train_step"  # `write_dataset`'s
 
 
-def write_dataset(root: Path, cameras: list[str], image_size: int, frames: int) -> Path:
+def noise(rng: np.random.Generator, frame: int, size: int) -> np.ndarray:
+    return rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
+
+
+def write_dataset(root: Path, cameras: list[str], image_size: int, frames: int, image=noise) -> Path:
+    """One episode of `frames` frames, each camera's `image(rng, frame, image_size)` stored as a PNG in the parquet
+    files."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {cam: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
                 for cam in cameras}
     features["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": None}
-    ds = LeRobotDataset.create("local/train_step", fps=FPS, features=features, root=root, use_videos=False)
+    ds = LeRobotDataset.create(REPO_ID, fps=FPS, features=features, root=root, use_videos=False)
     rng = np.random.default_rng(0)
-    for _ in range(frames):
-        frame = {cam: rng.integers(0, 255, (image_size, image_size, 3), dtype=np.uint8) for cam in cameras}
+    for i in range(frames):
+        frame = {cam: image(rng, i, image_size) for cam in cameras}
         ds.add_frame(frame | {"observation.state": rng.standard_normal(STATE_DIM).astype(np.float32),
                               "action": rng.uniform(-1, 1, ACTION_DIM).astype(np.float32),
                               "task": "put the black bowl on the plate"})
@@ -104,12 +111,12 @@ def run(size: str, workdir: Path, steps: int, warmup: int, dtype: str) -> dict:
                                hidden_size=128 if size == "quickstart" else 64, init_std=0.3)
     cfg = make_policy_config("jepa_wam", qwen_model=str(qwen), vjepa_checkpoint=None, device="cpu", dtype=dtype,
                              **overrides)
-    meta = LeRobotDataset("local/train_step", root=data).meta
+    meta = LeRobotDataset(REPO_ID, root=data).meta
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=meta).train()
     preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
 
-    live = LeRobotDataset("local/train_step", root=data, delta_timestamps=resolve_delta_timestamps(cfg, meta),
+    live = LeRobotDataset(REPO_ID, root=data, delta_timestamps=resolve_delta_timestamps(cfg, meta),
                           return_uint8=True)
     # What `jepawam-cache` does, with the policy's own (random) encoder instead of a checkpoint's.
     plan = cfg.cache_plan(policy.model.encoder)
@@ -121,7 +128,7 @@ def run(size: str, workdir: Path, steps: int, warmup: int, dtype: str) -> dict:
 
     on_the_fly = time_steps(policy, preprocessor, live, batch_size, steps, warmup)
     cfg.feature_cache = str(cache)  # the same policy object and weights, now reading the cache
-    cached_data = LeRobotDataset("local/train_step", root=data,
+    cached_data = LeRobotDataset(REPO_ID, root=data,
                                  delta_timestamps=resolve_delta_timestamps(cfg, meta), return_uint8=True)
     cached = time_steps(policy, preprocessor, cached_data, batch_size, steps, warmup)
     row = {"size": size, "batch_size": batch_size, "steps": steps, "threads": torch.get_num_threads(),

@@ -61,15 +61,18 @@ def observation(batch: dict) -> dict:
 
 
 def write_dataset(root: Path, episodes: int = 2, length: int = 12, cameras=CAMERAS, image_size: int = IMAGE_SIZE,
-                  state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM, repo_id: str = TOY_REPO) -> Path:
-    """A LeRobotDataset v3 of random frames, by default with the tiny policy's features."""
+                  state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM, repo_id: str = TOY_REPO,
+                  video: bool = False) -> Path:
+    """A LeRobotDataset v3 of random frames, by default with the tiny policy's features and its cameras stored as
+    images in the parquet files (`video`: as videos)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    features = {cam: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
-                for cam in cameras}
+    features = {cam: {"dtype": "video" if video else "image", "shape": (image_size, image_size, 3),
+                      "names": ["height", "width", "channels"]} for cam in cameras}
     features["observation.state"] = {"dtype": "float32", "shape": (state_dim,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (action_dim,), "names": None}
-    ds = LeRobotDataset.create(repo_id, fps=10, features=features, root=root, use_videos=False)
+    ds = LeRobotDataset.create(repo_id, fps=10, features=features, root=root, use_videos=video,
+                               **({"video_backend": "pyav"} if video else {}))
     rng = np.random.default_rng(0)
     for ep in range(episodes):
         for _ in range(length):

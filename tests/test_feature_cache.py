@@ -21,6 +21,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_policy_jepawam.cli.cache import frame_batches
+from lerobot_policy_jepawam.data.camera_reads import reads_no_cameras
 from lerobot_policy_jepawam.data.feature_cache import FeatureCache, build
 from lerobot_policy_jepawam.models.representation import encode_current, joint_target
 from lerobot_policy_jepawam.policies.jepa_wam.camera_frames import camera_frames
@@ -166,3 +167,4 @@ def test_pi05_jepa_reads_the_same_teacher_targets_from_the_cache(data, tmp_path)
     got = cached.world_model_target({"index": live_batch["index"]})
     assert got.shape == expected.shape and torch.allclose(got, expected, rtol=1e-2, atol=1e-2)
     assert not cached._teacher  # loaded only to check the cache's weights hash
+    assert not reads_no_cameras(meta)  # PaliGemma encodes frame t: the training dataset still decodes it

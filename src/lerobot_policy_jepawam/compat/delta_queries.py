@@ -13,13 +13,17 @@ LeRobot imports this plugin on every CLI call, and other policies' runs must rea
 the column read is installed only when a jepa_wam or pi05_jepa config is made (their `__post_init__`), which LeRobot's
 CLIs and `jepawam-cache` do while parsing the command line, before they make the dataset. `lerobot-train` then starts
 its DataLoader workers by spawning (its `dataloader_multiprocessing_context`), and a spawned worker makes no config:
-so from then on a reader is pickled as a call to `_restore`, which installs the column read in the worker too.
+so from then on a reader is pickled as a call to `_restore`, which installs the column read in the worker too, and
+there turns the reader of a dataset whose policy reads every camera from a feature cache into one that reads no camera
+(`data/camera_reads.py`).
 """
 
 import copyreg
 
 import torch
 from lerobot.datasets.dataset_reader import DatasetReader
+
+from lerobot_policy_jepawam.data import camera_reads
 
 LEROBOT_QUERY = DatasetReader._query_hf_dataset  # LeRobot's own, which the tests and benchmarks compare against
 
@@ -45,7 +49,7 @@ def _restore(state: dict) -> DatasetReader:
     install()
     reader = DatasetReader.__new__(DatasetReader)
     reader.__dict__.update(state)
-    return reader
+    return camera_reads.without_cameras(reader)
 
 
 def _reduce(reader: DatasetReader):
@@ -55,4 +59,5 @@ def _reduce(reader: DatasetReader):
 def install() -> None:
     """Read delta queries from their columns in this process and in the DataLoader workers it spawns from now on."""
     DatasetReader._query_hf_dataset = query_columns
-    copyreg.pickle(DatasetReader, _reduce)
+    for reader in (DatasetReader, camera_reads.CameraFreeReader):
+        copyreg.pickle(reader, _reduce)

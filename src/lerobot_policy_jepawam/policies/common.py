@@ -9,6 +9,7 @@ from huggingface_hub import ModelCard
 from torch import Tensor
 
 from lerobot_policy_jepawam.compat.process_group_exit import hold_process_group_until_exit
+from lerobot_policy_jepawam.data import camera_reads
 from lerobot_policy_jepawam.data.feature_cache import FeatureCache, describe
 from lerobot_policy_jepawam.data.statistics import use_global_statistics
 from lerobot_policy_jepawam.models.representation import warn_if_offset_exceeds_episodes
@@ -21,8 +22,10 @@ class JepaPolicyMixin:
     `train_step` buffer (the optimizer steps taken, saved with the weights) and whose `forward` returns through
     `logged`."""
 
-    def init_policy(self, config, dataset_meta, world_model: bool = True) -> None:
-        """Before the model is built. `world_model`: whether training reads frames t+δ."""
+    def init_policy(self, config, dataset_meta, world_model: bool = True, cameras_from_cache: bool = False) -> None:
+        """Before the model is built. `world_model`: whether training reads frames t+δ. `cameras_from_cache`: whether
+        training reads no camera frame at all, every feature it needs of them coming from `config.feature_cache`; the
+        DataLoader workers of the dataset whose `dataset_meta` this is then decode none (`camera_reads`)."""
         config.validate_features()
         hold_process_group_until_exit()  # else a gloo run may hang on exit
         self.config = config
@@ -33,6 +36,8 @@ class JepaPolicyMixin:
             use_global_statistics(dataset_meta)
             if world_model:
                 warn_if_offset_exceeds_episodes(config.future_offset, dataset_meta)
+            if cameras_from_cache:  # lerobot-train's `dataset.meta`, which it pickles into the workers after this
+                camera_reads.read_no_cameras(dataset_meta)
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step, right after that step's `forward`."""

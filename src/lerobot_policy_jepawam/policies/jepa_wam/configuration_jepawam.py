@@ -266,7 +266,8 @@ class JepaWamConfig(PreTrainedConfig):
     @property
     def observation_delta_indices(self) -> list[int] | None:
         # One list covers every observation key in LeRobot 0.6.1: images and state both get a T=2 axis.
-        # A feature cache already holds the targets, so the future frame is not decoded at all.
+        # A feature cache already holds the targets, so the future frame is not decoded at all (nor, in lerobot-train's
+        # DataLoader workers, frame t: `data/camera_reads.py`).
         if self.transition_loss_weight <= 0 or self.feature_cache:
             return None
         return [0, self.future_offset]

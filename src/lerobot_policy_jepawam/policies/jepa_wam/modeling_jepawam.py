@@ -126,7 +126,9 @@ class JepaWamPolicy(JepaPolicyMixin, PeftFineTuning, RealTimeChunking, PreTraine
         if config.deploy_only and config.use_peft:
             raise ValueError("`deploy_only` merges Qwen's LoRA before LeRobot loads a PEFT adapter, which holds the "
                              "fine-tuned copy of that LoRA: drop `--policy.deploy_only` for a PEFT checkpoint.")
-        self.init_policy(config, dataset_meta, world_model=config.transition_loss_weight > 0)
+        # With a feature cache, training reads Z_t and the target from it and no camera frame.
+        self.init_policy(config, dataset_meta, world_model=config.transition_loss_weight > 0,
+                         cameras_from_cache=bool(config.feature_cache))
         # Decided once, for the device lerobot places the policy on (`config.device`).
         self.compute_dtype = compute_dtype(config, torch.device(config.device).type)
         self.model = JepaWamModel(config, from_checkpoint_dir, self.compute_dtype)

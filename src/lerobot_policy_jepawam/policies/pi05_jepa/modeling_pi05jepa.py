@@ -146,6 +146,7 @@ class PI05JepaPolicy(JepaPolicyMixin, PI05Policy):
         # PI05Policy.__init__ less its hard-coded `PI05Pytorch`, so the model is built once.
         require_package("transformers", extra="pi")
         PreTrainedPolicy.__init__(self, config)
+        # Not `cameras_from_cache`: PaliGemma encodes frame t of every camera; the cache spares the t+δ frames alone.
         self.init_policy(config, dataset_meta)
         self.init_rtc_processor()
         self.model = PI05JepaPytorch(config, rtc_processor=self.rtc_processor)
