@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import BIN
+from helpers import BIN, tiny_overrides
 
 from lerobot_policy_jepawam.diagnostics import bootstrap, probes, sampling, spatial
 from lerobot_policy_jepawam.diagnostics.features import Features
@@ -243,3 +243,147 @@ def test_bad_input_is_one_line_naming_the_flag(square, backbones, tmp_path, flag
     with pytest.raises(SystemExit) as exited:
         diagnose(parse(DiagnoseConfig, flags(square, backbones, tmp_path, flag)))
     assert reason in exited.value.code and "\n" not in exited.value.code
+
+
+# --- the policy's own prediction (`--policy.path`) ----------------------------------------------------------------
+
+def square_config(backbones, **overrides):
+    """The tiny policy on the moving square: its camera, its 2-D state and action, and δ = the design's 10 frames."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_policy_jepawam.policies.jepa_wam.configuration_jepawam import JepaWamConfig
+
+    features = dict(input_features={CAMERA: PolicyFeature(FeatureType.VISUAL, (3, 48, 48)),
+                                    "observation.state": PolicyFeature(FeatureType.STATE, (2,))},
+                    output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))})
+    return JepaWamConfig(**tiny_overrides(backbones) | features | dict(
+        camera_keys=[CAMERA], device="cpu", push_to_hub=False, future_offset=10) | overrides)
+
+
+@pytest.fixture(scope="module")
+def square_policy(square, backbones, tmp_path_factory) -> Path:
+    """A tiny jepa_wam checkpoint as lerobot-train saves it, untrained, whose train_config.json names the square."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    directory = tmp_path_factory.mktemp("square_policy") / "pretrained_model"
+    meta = LeRobotDataset(SQUARE_REPO, root=square).meta
+    torch.manual_seed(0)
+    config = square_config(backbones)
+    policy = make_policy(config, ds_meta=meta)
+    for part in (policy, *make_pre_post_processors(config, dataset_stats=meta.stats)):
+        part.save_pretrained(directory)
+    (directory / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": SQUARE_REPO,
+                                                                         "root": str(square)}}))
+    return directory
+
+
+def policy_flags(square: Path, checkpoint: Path, out: Path, *more: str) -> list[str]:
+    return [f"--dataset.repo_id={SQUARE_REPO}", f"--dataset.root={square}", f"--output_dir={out}",
+            f"--policy.path={checkpoint}", "--device=cpu", "--probes=residual,displacement", *more]
+
+
+def diagnosed(*flags: str) -> dict:
+    from lerobot_policy_jepawam.cli.common import parse
+    from lerobot_policy_jepawam.cli.diagnose import DiagnoseConfig, diagnose
+
+    return diagnose(parse(DiagnoseConfig, list(flags)))
+
+
+def test_the_policys_prediction_is_its_training_forwards_head_output_on_the_same_transitions(
+        square, square_policy, tmp_path):
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_policy_jepawam.diagnostics import prediction
+    from lerobot_policy_jepawam.diagnostics.features import load_or_encode
+    from lerobot_policy_jepawam.diagnostics.frames import episodes_of
+
+    results = diagnosed(*policy_flags(square, square_policy, tmp_path))
+    section = results["prediction"]
+    assert section["settings"]["training_data"] == {"dataset": "same", "trained_repo_id": SQUARE_REPO,
+                                                    "trained_root": str(square), "trained_episodes_by_split": [8, 2, 2]}
+    text = (tmp_path / "diagnostics.md").read_text()
+    cosine = section["cosine"]["prediction"]
+    assert "## The policy's own prediction" in text and "**In sample**" in text
+    low, high = cosine["ci"]
+    assert f"| The policy's prediction Ŷ | {cosine['value']:.3f} | {low:.3f}, {high:.3f} |" in text
+    # The frozen joint target's R² in the section is the frozen analysis' own, on the same resamples.
+    assert section["residual"]["joint"] == results["residual"]["joint"]
+    assert section["displacement"]["joint"] == results["displacement"]["joint"]
+
+    def stored(file: str, kind):
+        found, reused = load_or_encode(Path(file), json.loads(str(np.load(file)["settings"])), None, kind)
+        assert reused
+        return found
+
+    own = stored(section["settings"]["features"], prediction.PolicyFeatures)
+    # Y as the policy computes it is the frozen analyses' joint target, transition by transition.
+    np.testing.assert_allclose(own.target_pooled, stored(results["settings"]["features"], Features).transition_joint,
+                               rtol=1e-4, atol=1e-5)
+    # The same transitions as lerobot-train loads them, through the saved preprocessor and the training forward.
+    config = prediction.load_config(str(square_policy))
+    policy, preprocessor = prediction.load_policy(config, str(square_policy), "cpu")
+    meta = LeRobotDataset(SQUARE_REPO, root=square).meta
+    dataset = LeRobotDataset(SQUARE_REPO, root=square, delta_timestamps=resolve_delta_timestamps(config, meta))
+    design = sampling.design(episodes_of(meta), step=2, seed=0)
+    test = np.flatnonzero(design.split[design.transition_episode] == sampling.TEST)
+    batch = preprocessor(torch.utils.data.default_collate([dataset[int(t)] for t in design.transition_start[test]]))
+    heads = []
+    hook = policy.model.transition_head.register_forward_hook(lambda module, args, output: heads.append(output))
+    with torch.no_grad():
+        _, logs = policy.forward(batch)
+        ours = prediction.prediction(policy, batch)
+    hook.remove()
+    torch.testing.assert_close(ours["prediction"], heads[0])
+    np.testing.assert_allclose(own.prediction_pooled[test], heads[0].mean(1).numpy(), rtol=1e-4, atol=1e-5)
+    assert 1 - own.cos_prediction[test].mean() == pytest.approx(logs["transition_loss"], abs=1e-5)
+    assert np.isnan(own.cos_training_mean[design.split[design.transition_episode] == sampling.TRAIN]).all()
+
+
+def test_a_head_that_outputs_its_target_has_cosine_one_and_the_joint_targets_r2(square, square_policy, tmp_path,
+                                                                                  monkeypatch):
+    from lerobot_policy_jepawam.models.transition_head import TransitionHead
+    from lerobot_policy_jepawam.policies.jepa_wam.modeling_jepawam import JepaWamModel
+
+    target, encode = {}, JepaWamModel.encode
+
+    def keep_target(model, images, future):
+        z_t, target["y"] = encode(model, images, future)
+        return z_t, target["y"]
+
+    monkeypatch.setattr(JepaWamModel, "encode", keep_target)
+    monkeypatch.setattr(TransitionHead, "forward", lambda head, hidden: target["y"])
+    section = diagnosed(*policy_flags(square, square_policy, tmp_path))["prediction"]
+    cosine = section["cosine"]
+    assert cosine["prediction"]["value"] == pytest.approx(1, abs=1e-5)
+    assert cosine["prediction"]["ci"] == pytest.approx([1, 1], abs=1e-5)
+    assert cosine["prediction_minus_copy_present"]["value"] > 0.01  # the static current is not the target
+    for probe in ("residual", "displacement"):
+        assert section[probe]["prediction"]["value"] == pytest.approx(section[probe]["joint"]["value"], abs=1e-4)
+        assert section[probe]["joint_minus_prediction"]["value"] == pytest.approx(0, abs=1e-4)
+    np.testing.assert_allclose(section["residual"]["prediction"]["per_step"], section["residual"]["joint"]["per_step"],
+                               atol=1e-4)
+
+
+@pytest.mark.parametrize(("checkpoint", "reason"), [
+    ("vjepa_only", "trained with --policy.transition_loss_weight=0.0 (the 'V-JEPA only' ablation): it has no "
+                   "transition head"),
+    ("pi05_jepa", "a pi05_jepa checkpoint: its Ŷ comes from its future tokens"),
+    ("missing", "no policy checkpoint could be read there"),
+    ("with_encoder_flags", "probes the checkpoint's own encoder, its target's: drop --policy.vjepa_preset"),
+])
+def test_a_checkpoint_without_a_comparable_prediction_is_one_line_naming_the_flag(square, backbones, square_policy,
+                                                                                 tmp_path, checkpoint, reason):
+    from helpers import jepa_config
+
+    directory, more = tmp_path / checkpoint, []
+    if checkpoint == "vjepa_only":
+        square_config(backbones, transition_loss_weight=0.0).save_pretrained(directory)
+    elif checkpoint == "pi05_jepa":
+        jepa_config().save_pretrained(directory)
+    elif checkpoint == "with_encoder_flags":
+        directory, more = square_policy, ["--policy.vjepa_preset=vit_tiny"]
+    with pytest.raises(SystemExit) as exited:
+        diagnosed(*policy_flags(square, directory, tmp_path / "out", *more))
+    assert reason in exited.value.code and "--policy." in exited.value.code and "\n" not in exited.value.code

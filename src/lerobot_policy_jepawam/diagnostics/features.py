@@ -123,15 +123,15 @@ def encode(encoder: VJEPAEncoder, design: Design, frames, device: str, show_prog
     return Features(**{name: np.concatenate(value) for name, value in parts.items()})
 
 
-def load_or_encode(path: Path, description: dict, make) -> tuple[Features, bool]:
-    """The features at `path` when they were made with `description`, else `make()`'s, saved there. Also whether
-    they were read back."""
+def load_or_encode(path: Path, description: dict, make, kind: type = Features):
+    """The `kind` dataclass of arrays at `path` when it was made with `description`, else `make()`'s, saved there.
+    Also whether it was read back."""
     if path.is_file():
         with np.load(path) as stored:
             if json.loads(str(stored["settings"])) == description:
-                return Features(**{f.name: stored[f.name] for f in fields(Features)}), True
-    features = make()
+                return kind(**{f.name: stored[f.name] for f in fields(kind)}), True
+    made = make()
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {f.name: getattr(features, f.name) for f in fields(Features)}
+    arrays = {f.name: getattr(made, f.name) for f in fields(kind)}
     write_atomically(path, lambda tmp: np.savez(tmp, settings=json.dumps(description, sort_keys=True), **arrays))
-    return features, False
+    return made, False

@@ -29,6 +29,12 @@ def robot_states(dataset) -> np.ndarray:
     return np.asarray(_column(dataset, OBS_STATE), dtype=np.float64).reshape(dataset.meta.total_frames, -1)
 
 
+def frame_tasks(dataset) -> list[str]:
+    """The instruction of every frame, by global index."""
+    names = {int(i): name for name, i in dataset.meta.tasks["task_index"].items()}
+    return [names[int(i)] for i in np.asarray(_column(dataset, "task_index")).reshape(-1)]
+
+
 class CameraFrames:
     """One camera's frames by global index, as (n, 3, H, W) floats in [0, 1] like LeRobot's loader gives them.
     `dataset` must hold all its episodes, so that a row's position is its global index."""

@@ -58,14 +58,14 @@ def _listed(values: np.ndarray) -> list[float | None]:
     return [None if np.isnan(v) else float(v) for v in values]
 
 
-def _estimate(counts: np.ndarray, statistic) -> dict:
+def estimate(counts: np.ndarray, statistic) -> dict:
     """`statistic(counts)` -> (resamples,) on the test set itself and its 95 % bootstrap interval."""
     value = float(statistic(bootstrap.identity(counts.shape[1]))[0])
     return {"value": value, "ci": bootstrap.interval(statistic(counts))}
 
 
-def _paired(counts: np.ndarray, first, second) -> dict:
-    return _estimate(counts, lambda c: first(c) - second(c))
+def paired(counts: np.ndarray, first, second) -> dict:
+    return estimate(counts, lambda c: first(c) - second(c))
 
 
 def gap_representations(features: Features, design: Design) -> dict[str, np.ndarray]:
@@ -91,8 +91,8 @@ def gap_decoding(features: Features, design: Design, counts: np.ndarray) -> dict
                                                                           s.test_episode)
         confusion = np.zeros((GAP_STEPS, GAP_STEPS), int)  # rows: true gap, columns: predicted
         np.add.at(confusion, (labels[s.test], predicted), 1)
-        result[name] = _estimate(counts, accuracy[name]) | {"alpha": probe.alpha, "confusion": confusion.tolist()}
-    result["joint_minus_endpoint_diff"] = _paired(counts, accuracy["joint"], accuracy["endpoint_diff"])
+        result[name] = estimate(counts, accuracy[name]) | {"alpha": probe.alpha, "confusion": confusion.tolist()}
+    result["joint_minus_endpoint_diff"] = paired(counts, accuracy["joint"], accuracy["endpoint_diff"])
     return result
 
 
@@ -111,9 +111,9 @@ def unseen_gap(features: Features, design: Design, counts: np.ndarray) -> dict:
         error = np.abs(probe.predict(x[s.test])[:, 0] - frames[s.test])
         mae = {row: (lambda c, m=mask, e=error: bootstrap.ratio(c, e * m, m.astype(float), s.test_episode))
                for row, mask in rows.items()}
-        result[name] = {row: _estimate(counts, statistic) for row, statistic in mae.items()} | {"alpha": probe.alpha}
+        result[name] = {row: estimate(counts, statistic) for row, statistic in mae.items()} | {"alpha": probe.alpha}
         overall[name] = mae["overall"]
-    result["endpoint_diff_minus_joint"] = _paired(counts, overall["endpoint_diff"], overall["joint"])
+    result["endpoint_diff_minus_joint"] = paired(counts, overall["endpoint_diff"], overall["joint"])
     return result
 
 
@@ -136,37 +136,47 @@ def residual_target(states: np.ndarray, design: Design) -> np.ndarray:
     return path[:, 1:-1] - ((1 - k) * path[:, :1] + k * path[:, -1:])
 
 
-def residual_trajectory(features: Features, design: Design, states: np.ndarray, counts: np.ndarray) -> dict:
+COMPARED = (("joint", "endpoint_diff"),)  # the frozen analyses' paired difference: first minus second
+
+
+def residual_trajectory(features: Features | None, design: Design, states: np.ndarray, counts: np.ndarray,
+                        representations: dict[str, np.ndarray] | None = None, compared=COMPARED) -> dict:
+    """(c) of each of `representations` (per transition; default the endpoint difference and the joint target of
+    `features`), and the paired difference of each pair of names in `compared`."""
     target = residual_target(states, design)
     _, steps, dims = target.shape
     s = Samples(design, design.transition_episode)
     result, means, per_step = {"steps": steps, "state_dims": dims}, {}, {}
-    for name, x in transition_representations(features, design).items():
+    for name, x in (representations or transition_representations(features, design)).items():
         probe, r2 = _r2_probe(x, target.reshape(len(target), -1), s)
         step_r2 = _per_step(r2, steps, dims)
         means[name] = lambda c, step_r2=step_r2: _nanmean(step_r2(c), axis=1)
         point = r2(bootstrap.identity(counts.shape[1]))[0]
         per_step[name] = step_r2(bootstrap.identity(counts.shape[1]))[0]
-        result[name] = _estimate(counts, means[name]) | {
+        result[name] = estimate(counts, means[name]) | {
             "alpha": probe.alpha, "per_step": _listed(per_step[name]), "constant_outputs": int(np.isnan(point).sum())}
-    difference = per_step["joint"] - per_step["endpoint_diff"]
-    result["joint_minus_endpoint_diff"] = _paired(counts, means["joint"], means["endpoint_diff"]) | {
-        "steps_joint_better": int((difference > 0).sum()),
-        "per_step_range": [float(np.nanmin(difference)), float(np.nanmax(difference))]}
+    for first, second in compared:
+        difference = per_step[first] - per_step[second]
+        result[f"{first}_minus_{second}"] = paired(counts, means[first], means[second]) | {
+            f"steps_{first}_better": int((difference > 0).sum()),
+            "per_step_range": [float(np.nanmin(difference)), float(np.nanmax(difference))]}
     return result
 
 
-def endpoint_displacement(features: Features, design: Design, states: np.ndarray, counts: np.ndarray) -> dict:
+def endpoint_displacement(features: Features | None, design: Design, states: np.ndarray, counts: np.ndarray,
+                          representations: dict[str, np.ndarray] | None = None, compared=COMPARED) -> dict:
+    """(d), of `representations` and `compared` as `residual_trajectory`'s."""
     target = states[design.transition_end] - states[design.transition_start]
     s = Samples(design, design.transition_episode)
     result, means = {"state_dims": target.shape[1]}, {}
-    for name, x in transition_representations(features, design).items():
+    for name, x in (representations or transition_representations(features, design)).items():
         probe, r2 = _r2_probe(x, target, s)
         means[name] = lambda c, r2=r2: _nanmean(r2(c), axis=1)
         point = r2(bootstrap.identity(counts.shape[1]))[0]
-        result[name] = _estimate(counts, means[name]) | {
+        result[name] = estimate(counts, means[name]) | {
             "alpha": probe.alpha, "per_dim": _listed(point), "constant_outputs": int(np.isnan(point).sum())}
-    result["joint_minus_endpoint_diff"] = _paired(counts, means["joint"], means["endpoint_diff"])
+    for first, second in compared:
+        result[f"{first}_minus_{second}"] = paired(counts, means[first], means[second])
     return result
 
 

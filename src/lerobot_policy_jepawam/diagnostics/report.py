@@ -1,7 +1,8 @@
 """`diagnostics.md`: each analysis' table laid out as the paper's, the paper's numbers beside the measured ones.
 
 The paper's numbers are its appendix tables on RoboTwin Clean-20 (external camera, ViT-L V-JEPA 2.1 at 384 px),
-where one gap step is 10 frames at 25 fps and δ = 50 frames.
+where one gap step is 10 frames at 25 fps and δ = 50 frames. The section "The policy's own prediction"
+(`--policy.path`) has no counterpart in the paper.
 """
 
 from lerobot_policy_jepawam.diagnostics.sampling import PAPER_FPS, PAPER_GAP_FRAMES, UNSEEN_GAPS
@@ -143,6 +144,92 @@ def _spatial(r: dict) -> list[str]:
     return lines
 
 
+COSINE_NAMES = {"prediction": "The policy's prediction Ŷ", "copy_present": "Copy the present: Y of (O_t, O_t)",
+                "training_mean": "Training mean of Y (ignores the scene)",
+                "static_future": "Static future: Y of (O_t+δ, O_t+δ) (sees O_t+δ)"}
+PROBED_NAMES = {"current": "Current only, Pool(Z_t)", "prediction": "The policy's prediction, Pool(Ŷ)",
+                "joint": "Joint target, Pool(Y) (frozen)"}
+
+
+def _seen(s: dict) -> str:
+    data = s["training_data"]
+    if data["dataset"] == "other":
+        root = f"`{data['trained_root']}`" if data["trained_root"] else "LeRobot's cache"
+        return (f"The policy was trained on `{data['trained_repo_id']}` at {root}, not on this dataset: Ŷ is out of "
+                "sample for it, unless these episodes repeat its training ones.")
+    if data["dataset"] == "unknown":
+        return ("The checkpoint has no train_config.json: whether the policy saw these episodes is unknown; on its "
+                "training dataset every Ŷ here is in sample for it.")
+    train, validation, test = data["trained_episodes_by_split"]
+    where = (f"on {train} / {validation} / {test} of the probes' train / validation / test episodes, so its Ŷ is in "
+             "sample for it there")
+    if test:
+        return (f"**In sample**: the policy was trained on this dataset, {where}, the test split's included: neither "
+                "the cosine nor the probes are out of sample for the policy. Diagnose it on episodes it never saw, "
+                "e.g. demonstrations recorded at another seed.")
+    return f"The policy was trained on this dataset, {where}; the test episodes it never saw."
+
+
+def _prediction_header(r: dict) -> list[str]:
+    s = r["settings"]
+    delta = f"δ = {s['delta_frames']} frames, the policy's own"
+    if s["delta_frames"] != s["future_offset"]:
+        delta = (f"δ = {s['delta_frames']} frames, **not the δ = {s['future_offset']} its head was trained to "
+                 "predict**: where the fps allows, choose --gap_seconds to make five gap steps its δ")
+    cameras = ", ".join(f"`{k}`" for k in s["camera_keys"])
+    return ["## The policy's own prediction", "",
+            f"Checkpoint `{s['path']}` (weights sha256 `{s['sha256'][:12]}`), target `{s['transition_target']}`, "
+            f"alignment `{s['alignment']}`, computing in {s['compute_dtype']}. Ŷ = G_φ(hidden states at the visual "
+            "positions), computed as training computes it (deployment never does), on the design's transitions "
+            f"(O_t, O_t+δ; {delta}), the instruction and state of frame t through the policy's saved preprocessor; "
+            f"camera `{s['camera']}` of its {cameras}.", "", _seen(s)]
+
+
+def _cosine(r: dict) -> list[str]:
+    cosine = r["cosine"]
+    lines = [f"### Cosine to the target, {r['test_transitions']} test transitions", "",
+             "Patch-wise cos(·, Y), the mean over patches and transitions (the loss is 1 − it); the references on the "
+             "same transitions.", "", "| Prediction of Y | cos ↑ | 95 % CI |", "|---|---|---|"]
+    lines += [f"| {label} | {cosine[name]['value']:.3f} | {_ci(cosine[name]['ci'], 3)} |"
+              for name, label in COSINE_NAMES.items()]
+    lines += ["", f"Ŷ − copy the present: {_with_ci(cosine['prediction_minus_copy_present'], 3, True)}; Ŷ − training "
+                  f"mean: {_with_ci(cosine['prediction_minus_training_mean'], 3, True)}. How close Ŷ is to copying the "
+                  f"present, cos(Ŷ, Y of (O_t, O_t)): {_with_ci(cosine['prediction_to_copy_present'], 3)}."]
+    if r["settings"]["alignment"] == "irepa":
+        lines += ["", "iREPA: Y is normalised over each view's patches, as its loss compares them, so its patch mean "
+                      "is zero and the pooled probes below read little by construction."]
+    return lines
+
+
+def _anticipation(r: dict) -> list[str]:
+    residual, displacement = r["residual"], r["displacement"]
+    ahead = residual["prediction_minus_current"]
+    lines = ["### What a probe reads of the transition", "",
+             "Probes (c) and (d) on the design's splits, ridge chosen on the validation episodes: the "
+             f"{residual['steps']} intermediate states less the straight line, and s_t+δ − s_t. Pool(Ŷ) holds only "
+             "what O_t and the "
+             "instruction imply: above Pool(Z_t), the policy anticipates; level with it, Ŷ holds no more of the "
+             "transition than the present frame.", "",
+             "| Representation | (c) residual, mean R² ↑ | 95 % CI | (d) displacement, mean R² ↑ | 95 % CI |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {label} | {residual[name]['value']:.3f} | {_ci(residual[name]['ci'], 3)} | "
+              f"{displacement[name]['value']:.3f} | {_ci(displacement[name]['ci'], 3)} |"
+              for name, label in PROBED_NAMES.items()]
+    lines += ["", f"Ŷ − Z_t: residual {_with_ci(ahead, 3, True)}, Ŷ better at {ahead['steps_prediction_better']} of "
+                  f"{residual['steps']} steps; displacement "
+                  f"{_with_ci(displacement['prediction_minus_current'], 3, True)}. Joint target − Ŷ: residual "
+                  f"{_with_ci(residual['joint_minus_prediction'], 3, True)}, displacement "
+                  f"{_with_ci(displacement['joint_minus_prediction'], 3, True)}.", "",
+              "| Step k, residual R² | " + " | ".join(PROBED_NAMES.values()) + " |", "|---|---|---|---|"]
+    for k, values in enumerate(zip(*(residual[name]["per_step"] for name in PROBED_NAMES), strict=True), 1):
+        lines.append(f"| {k} | " + " | ".join("–" if v is None else f"{v:.3f}" for v in values) + " |")
+    return lines
+
+
+def _prediction(r: dict) -> list[str]:
+    return [*_prediction_header(r), "", *_cosine(r), "", *_anticipation(r)]
+
+
 def markdown(results: dict) -> str:
     """The report of `results` (`probes.analyse`'s, with its "settings"), the paper's numbers beside each."""
     settings = results["settings"]
@@ -152,4 +239,6 @@ def markdown(results: dict) -> str:
     for probe, section in sections.items():
         if probe in results:
             lines += ["", *section(results[probe])]
+    if "prediction" in results:
+        lines += ["", *_prediction(results["prediction"])]
     return "\n".join(lines) + "\n"
