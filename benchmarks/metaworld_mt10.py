@@ -33,7 +33,6 @@ and only the tasks missing from the record are evaluated. table.md holds every t
 import argparse
 import hashlib
 import json
-import math
 import re
 import shutil
 import time
@@ -53,7 +52,9 @@ from lerobot_policy_jepawam.cli.quickstart import (
     record_demos,
     write_backbones,
 )
+from lerobot_policy_jepawam.cli.significance import mcnemar, wilson
 from lerobot_policy_jepawam.data.files import write_atomically
+from lerobot_policy_jepawam.policies.jepa_wam.precision import describe_cpu
 from lerobot_policy_jepawam.sim.config import split_tasks
 from lerobot_policy_jepawam.sim.demos import video_backend
 
@@ -71,11 +72,13 @@ RECORD = Path(__file__).parents[1] / "docs" / "metaworld_mt10.json"
 CHECKPOINT = "train/checkpoints/last/pretrained_model"
 # lerobot-eval seeds episode i with seed + i whatever the batch, so the batch changes no episode (ACT's reach-v3 at
 # batch 1 repeats its first ten episodes at batch 10, rewards to 0.01). It changes the time: ten async envs on two
-# cores thrash, and a failing ACT episode takes 45 s at batch 10 against 13-23 s alone. jepa_wam's row ran at 10.
+# cores thrash, and a failing ACT episode takes 45 s at batch 10 against 13-23 s alone. jepa_wam's rows run at 10,
+# the fastest for its policy on 2 cores (benchmarks/eval_throughput.py; the λ_wm = 0 row's record ran at 1).
 # Diffusion's sampler is compute-bound (10 passes of a 263M-parameter U-Net for each 32-step chunk: 3.5 s at batch 1,
 # 10 s at batch 10), so it runs ten envs in one process, stepped in turn: about 30 s an episode, not 80.
 EVAL_BATCH = {row: ("--eval.batch_size=1", "--eval.use_async_envs=false") for row in ROWS} | {
     "jepa_wam": ("--eval.batch_size=10", "--eval.use_async_envs=true"),
+    "jepa_wam_lambda0": ("--eval.batch_size=10", "--eval.use_async_envs=true"),
     "diffusion": ("--eval.batch_size=10", "--eval.use_async_envs=false")}
 
 
@@ -128,21 +131,31 @@ def peers_dataset(root: Path) -> dict:
 
 def prepare(cfg: QuickstartConfig, root: Path) -> None:
     """The stand-in backbones, the demonstrations, the peers' copy of them and jepa_wam's feature cache."""
+    prepare_demos(cfg, root)
+    done(root / "peers_data.json", lambda: peers_dataset(root))
+    cache_features(root)
+
+
+def prepare_demos(cfg: QuickstartConfig, root: Path) -> None:
+    """The stand-in backbones and the demonstrations."""
     done(root / "backbones.json", lambda: write_backbones(root / "backbones", cfg))
     done(root / "demos.json", lambda: {"expert_success": record_demos(cfg, root / "data")})
-    done(root / "peers_data.json", lambda: peers_dataset(root))
-    done(root / "features.json", lambda: timed([
+
+
+def cache_features(root: Path) -> dict:
+    """jepa_wam's feature cache of `root`'s demonstrations with `root`'s backbones (once)."""
+    return done(root / "features.json", lambda: timed([
         str(BIN / "jepawam-cache"), *jepa_wam_flags(root / "backbones", list(BENCH.policy_flags)),
         *dataset_flags(BENCH.repo_id, root / "data"), f"--cache_dir={root / 'features'}", "--batch_size=64",
         "--num_workers=1"], root / "features.log"))
 
 
-def train(row: str, root: Path, budget_s: float, steps: int | None = None) -> dict:
+def train(row: str, root: Path, budget_s: float, steps: int | None = None, seed: int = 1) -> dict:
     """Calibrate, then train the row for the budget, or for `steps` without calibrating; -> its steps, time per step
     (None uncalibrated), wall minutes, flags and checkpoint digest."""
     out, flags = root / row, row_train_flags(row, root)
     out.mkdir(exist_ok=True)
-    lerobot_train = [str(BIN / "lerobot-train"), "--seed=1", "--wandb.enable=false"]
+    lerobot_train = [str(BIN / "lerobot-train"), f"--seed={seed}", "--wandb.enable=false"]
     step_s = None
     if steps is None:
         shutil.rmtree(out / "calibration", ignore_errors=True)
@@ -173,7 +186,7 @@ def digest(checkpoint: Path) -> str:
     return hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).hexdigest()
 
 
-def trained(row: str, root: Path, budget_s: float, record: dict, steps: int | None = None) -> dict:
+def trained(row: str, root: Path, budget_s: float, record: dict, steps: int | None = None, seed: int = 1) -> dict:
     """The row's training record: kept under --output_dir, else in the record, where a checkpoint trained again for
     its recorded steps must be the recorded one before the row's recorded episodes may stand beside new ones. A row
     neither has trains for `steps`, or for the budget when None."""
@@ -185,11 +198,12 @@ def trained(row: str, root: Path, budget_s: float, record: dict, steps: int | No
         steps = recorded["steps"]
         if not (root / row / CHECKPOINT / "model.safetensors").is_file():
             (root / row / "train.json").unlink(missing_ok=True)
-    got = done(root / row / "train.json", lambda: train(row, root, budget_s, steps))
+    got = done(root / row / "train.json", lambda: train(row, root, budget_s, steps, seed))
     if recorded and got["checkpoint"] != recorded["checkpoint"]:
         raise SystemExit(f"{row}: its checkpoint ({got['checkpoint'][:12]}) is not the one its recorded episodes "
-                         f"came from ({recorded['checkpoint'][:12]}); remove \"{row}\" from the record to run "
-                         "the row anew")
+                         f"came from ({recorded['checkpoint'][:12]}). Training repeats its weights bit for bit on a "
+                         f"CPU of the kind that recorded them (one with AVX-512 BF16); this one: {describe_cpu()}. "
+                         f"Remove \"{row}\" from the record to run the row anew")
     return recorded or got
 
 
@@ -217,24 +231,9 @@ def write_record(path: Path, record: dict) -> None:
     write_atomically(path, lambda tmp: tmp.write_text(json.dumps(record, indent=1) + "\n"))
 
 
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    centre, spread = successes + z * z / 2, z * math.sqrt(successes * (n - successes) / n + z * z / 4)
-    return (centre - spread) / (n + z * z), (centre + spread) / (n + z * z)
-
-
 def cell(successes: int, n: int) -> str:
     low, high = wilson(successes, n)
     return f"{successes} / {n}, {100 * successes / n:.0f} % [{100 * low:.0f}–{100 * high:.0f}]"
-
-
-def mcnemar(a: list[bool], b: list[bool]) -> tuple[int, int, float]:
-    """The same episodes under two rows -> those only `a` solves, those only `b` solves, and the exact two-sided
-    McNemar p: how surprising a split this uneven is if either row were as likely to be the one that succeeds."""
-    only_a = sum(x and not y for x, y in zip(a, b, strict=True))
-    only_b = sum(y and not x for x, y in zip(a, b, strict=True))
-    n = only_a + only_b
-    p = min(1.0, 2 * sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2**n) if n else 1.0
-    return only_a, only_b, p
 
 
 def paired(episodes: dict, rows: list[str], tasks: list[str]) -> list[str]:
@@ -305,13 +304,18 @@ def main() -> None:
     print(run(args.output_dir, rows, args.budget_min * 60, args.record, steps))
 
 
+def demos_config(root: Path, tasks: str = "mt10", rollouts: str = ROLLOUTS) -> QuickstartConfig:
+    """The quickstart's MetaWorld set-up for the MT10 demonstrations and the random stand-in backbones."""
+    return QuickstartConfig(output_dir=root, env=QuickstartEnv(type="metaworld"), tasks=tasks, num_episodes=rollouts,
+                            encoder="random")
+
+
 def run(root: Path, rows: list[str], budget_s: float, record_path: Path, steps: dict[str, int] | None = None,
         tasks: str = "mt10", rollouts: str = ROLLOUTS) -> str:
     """Every stage not yet done -> the table."""
     root.mkdir(parents=True, exist_ok=True)
     record = read_record(record_path)
-    cfg = QuickstartConfig(output_dir=root, env=QuickstartEnv(type="metaworld"), tasks=tasks, num_episodes=rollouts,
-                           encoder="random")
+    cfg = demos_config(root, tasks, rollouts)
     prepare(cfg, root)
     for row in rows:
         entry = record.setdefault(row, {"train": None, "tasks": {}})
