@@ -211,7 +211,7 @@ def test_mt10_record_resumes_a_row_on_a_new_machine(tmp_path, monkeypatch):
     monkeypatch.setattr(mt10, "prepare", lambda cfg, root: None)
     trainings, evaluations, weights = [], [], ["abc"]
 
-    def train(row, root, budget_s, steps):
+    def train(row, root, budget_s, steps, seed):
         (root / row).mkdir(parents=True, exist_ok=True)
         trainings.append((row, steps))
         return {"steps": 10, "calibrated_s_per_step": 1.0, "train_minutes": 9.0, "flags": [], "checkpoint": weights[0]}
@@ -247,7 +247,8 @@ def test_mt10_record_resumes_a_row_on_a_new_machine(tmp_path, monkeypatch):
 
     weights[0] = "def"
     (tmp_path / "out" / "act" / "train.json").unlink()
-    with pytest.raises(SystemExit, match=r'act: its checkpoint \(def\) is not .* \(abc\); remove "act"'):
+    refusal = r'act: its checkpoint \(def\) is not .* \(abc\)\. Training .* this one: CPU .* Remove "act"'
+    with pytest.raises(SystemExit, match=refusal):
         mt10.run(tmp_path / "out", ["act"], 60.0, path, tasks="reach-v3,push-v3,drawer-open-v3",
                        rollouts="50")
 
@@ -291,7 +292,9 @@ def test_render_check_pairs_the_same_episodes_of_both_renders(tmp_path, monkeypa
     assert saved["stock"]["reach-v3"] == saved["render_480x0"]["reach-v3"] == {"successes": stock, "eval_s": 9}
     assert render.env_flags("stock") == ["--env.type=metaworld"]
     assert render.env_flags("128x4096") == ["--env.type=jepawam_metaworld", "--env.image_size=128",
-                                            "--env.shadow_size=4096"]
+                                            "--env.shadow_size=4096", "--env.multisample=true"]
+    assert render.env_flags("128x0-aliased")[1:] == ["--env.image_size=128", "--env.shadow_size=0",
+                                                     "--env.multisample=false"]
     with pytest.raises(SystemExit, match=r"--render: 'big' must be `stock` or SIZExSHADOW"):
         check(3, "big")
     assert render.pair_line("reach-v3", fast[:3], stock[:3]) in capsys.readouterr().out
@@ -387,3 +390,126 @@ def test_quickstart_stock_pairs_both_checkpoints_on_the_stock_env_with_the_fast_
     (out / stock.CHECKPOINTS["trained"] / "model.safetensors").write_bytes(b"retrained")
     with pytest.raises(SystemExit, match="is not the stock-trained checkpoint"):
         stock.run(run, out, "reach-v3", 2000, 4, record)
+
+
+def test_metaworld_robustness_records_each_task_and_resumes_from_the_record(tmp_path, monkeypatch):
+    from benchmarks import metaworld_robustness as bench
+    from lerobot_policy_jepawam.sim.tasks import PERTURBATIONS
+
+    mt10_record = {"jepa_wam": {"tasks": {"a-v3": {"successes": [True] * 4 + [False]},
+                                          "b-v3": {"successes": [True] * 3 + [False] * 2}}}}
+    assert bench.swept_tasks(mt10_record) == ["a-v3"]  # 80 % and up unperturbed
+    calls = []
+
+    def fake_cli(cmd, log):  # what jepawam-robustness leaves: one record per cell not yet recorded
+        flags = dict(arg.removeprefix("--").split("=", 1) for arg in cmd[1:])
+        calls.append(flags)
+        out = Path(flags["output_dir"])
+        for dimension in ["none", *flags["dimensions"].split(",")]:
+            for level in [0] if dimension == "none" else map(int, flags["levels"].split(",")):
+                path = out / "cells" / bench.cell_key(flags["env.task"], dimension, level)
+                path = path.with_suffix(".json")
+                if not path.is_file():
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    hits = [i < level for i in range(bench.EPISODES)]  # fewer failures at lower levels
+                    path.write_text(json.dumps({"task": flags["env.task"], "dimension": dimension, "level": level,
+                                                "successes": hits, "video_paths": [], "policy": "x"}))
+
+    monkeypatch.setattr(bench, "run_cli", fake_cli)
+    record_path = tmp_path / "record.json"
+    record = {}
+    bench.sweep_row("jepa_wam", ["a-v3"], tmp_path / "mt10", record, record_path)
+    assert [c["levels"] for c in calls] == ["3", "1,2,3,4,5"] and calls[0]["policy.deploy_only"] == "true"
+    saved = json.loads(record_path.read_text())["jepa_wam"]
+    assert len(saved) == 1 + len(PERTURBATIONS) + 2 * 4 and "video_paths" not in saved["a-v3/camera_3"]
+    assert saved["a-v3/light_5"]["successes"].count(True) == 5
+    # A new machine: the record's cells come back as the CLI's records, naming its own checkpoint.
+    other = tmp_path / "other"
+    bench.restore(saved, other / "jepa_wam" / "robustness", other / "ckpt")
+    restored = json.loads((other / "jepa_wam" / "robustness" / "cells" / "a-v3" / "camera_3.json").read_text())
+    assert restored["policy"] == str((other / "ckpt").resolve()) and restored["successes"] == saved["a-v3/camera_3"][
+        "successes"]
+    text = bench.table({"jepa_wam": saved}, ["jepa_wam", "act"], ["a-v3"])
+    assert "| jepa_wam | 0 [0–16] | 15 [5–36] |" in text  # ID: level 0 solves none of 20; camera 3: 3 of 20
+    assert "not yet" in text and "79.2" in text
+
+
+def test_lambda_seeds_pair_both_rows_per_seed_and_pooled_and_resume(tmp_path, monkeypatch):
+    """The λ_wm driver: each seed's two rows train with that seed on the shared encoder and cache, are evaluated task
+    by task into the record as each finishes, and resume from it; the table pairs the rows per seed and pooled."""
+    from benchmarks import metaworld_lambda as bench
+    from benchmarks import metaworld_mt10 as mt10
+
+    stages, trainings, evaluations = [], [], []
+    monkeypatch.setattr(mt10, "prepare_demos", lambda cfg, root: stages.append(("demos", root)))
+    monkeypatch.setattr(mt10, "cache_features", lambda root: stages.append(("features", root)))
+    monkeypatch.setattr(bench, "pretrain_encoder", lambda root, steps: stages.append(("encoder", steps)) or {
+        "sha256": "enc", "loss": 0.5})
+    (tmp_path / "mt10" / "data").mkdir(parents=True)
+    (tmp_path / "mt10" / "backbones" / bench.QWEN_DIR).mkdir(parents=True)
+    (tmp_path / "out" / "features").mkdir(parents=True)
+
+    def train(row, root, budget_s, steps, seed):
+        assert (root / "features").resolve() == (tmp_path / "out" / "features").resolve()
+        assert (root / "backbones" / bench.QWEN_DIR).resolve() == (tmp_path / "mt10" / "backbones" / "qwen").resolve()
+        (root / row / mt10.CHECKPOINT).mkdir(parents=True)
+        (root / row / mt10.CHECKPOINT / "model.safetensors").touch()
+        trainings.append((row, steps, seed))
+        return {"steps": steps, "calibrated_s_per_step": None, "train_minutes": 1.0, "flags": [],
+                "checkpoint": f"{row}{seed}"}
+
+    def evaluate(row, task, root):
+        evaluations.append((root.name, row, task))
+        # λ_wm = 0.5 solves the first half of each task's 4 episodes, λ_wm = 0 the first one alone
+        return {"successes": [i < (2 if row == "jepa_wam" else 1) for i in range(4)], "eval_s": 1}
+
+    monkeypatch.setattr(mt10, "train", train)
+    monkeypatch.setattr(mt10, "evaluate", evaluate)
+    monkeypatch.setattr(mt10, "EPISODES", 4)
+    monkeypatch.setattr(mt10, "RECORD", tmp_path / "mt10.json")  # the random stand-in's rows: reach alone so far
+    mt10.RECORD.write_text(json.dumps({row: {"tasks": {"reach-v3": {"successes": [True] * 4}}} for row in bench.ROWS}))
+    path = tmp_path / "record.json"
+    table = bench.run(tmp_path / "mt10", tmp_path / "out", [1, 2], 30, 20, path, tasks="reach-v3,push-v3")
+    assert ("encoder", 20) in stages and trainings == [("jepa_wam", 30, 1), ("jepa_wam_lambda0", 30, 1),
+                                                        ("jepa_wam", 30, 2), ("jepa_wam_lambda0", 30, 2)]
+    assert len(evaluations) == 8 and evaluations[0] == ("seed1", "jepa_wam", "reach-v3")
+    saved = json.loads(path.read_text())
+    assert saved["encoder"]["sha256"] == "enc" and saved["seeds"]["2"]["jepa_wam_lambda0"]["train"]["checkpoint"] == (
+        "jepa_wam_lambda02")
+    rows = {line.split(" | ")[0]: line.split(" | ")[1:] for line in table.splitlines()}
+    # per seed 4 of 8 against 2 of 8, the two λ_wm = 0 solves among λ_wm = 0.5's: 2 discordant pairs, p = 0.5
+    assert rows["| MetaWorld-pretrained, seed 1"] == ["4 / 8, 50 % [22–78]", "2 / 8, 25 % [7–59]", "2 / 0",
+                                                       "0.5 |"]
+    assert rows["| **MetaWorld-pretrained, 2 seeds pooled**"][:3] == ["8 / 16, 50 % [28–72]",
+                                                                      "4 / 16, 25 % [10–49]", "4 / 0"]
+    assert rows["| random stand-in (the MT10 table's rows), seed 1"][:2] == ["not yet", "not yet"]
+
+    # Resumed: nothing trains or is evaluated again; another encoder is refused by name.
+    bench.run(tmp_path / "mt10", tmp_path / "out", [1, 2], 30, 20, path, tasks="reach-v3,push-v3")
+    assert len(trainings) == 4 and len(evaluations) == 8
+    monkeypatch.setattr(bench, "pretrain_encoder", lambda root, steps: {"sha256": "other"})
+    with pytest.raises(SystemExit, match=r'is not the recorded encoder \(enc\); remove "encoder"'):
+        bench.run(tmp_path / "mt10", tmp_path / "out", [1], 30, 20, path, tasks="reach-v3,push-v3")
+
+
+@pytest.mark.slow
+def test_throughput_settings_reach_asynchronous_envs_workers():
+    """LeRobot starts asynchronous envs' workers by forkserver, which inherit no patch of this process: a setting's
+    episode cap and reflections travel in the env config, so the workers' envs stop as it says (and, by the same
+    `set_render`, render as it says: checked in process, where the scene can be read)."""
+    import mujoco
+
+    from benchmarks.eval_throughput import ThroughputEnvConfig
+
+    config = ThroughputEnvConfig(task="reach-v3", image_size=32, multisample=False, reflections=True, cap=7)
+    vec = config.create_envs(n_envs=2, use_async_envs=True)["reach-v3"][0]
+    try:
+        assert vec.call("_max_episode_steps") == (7, 7)
+    finally:
+        vec.close()
+    for reflections in (True, False):
+        config.reflections = reflections
+        env = config.create_envs(n_envs=1)["reach-v3"][0].envs[0]
+        scene = env._env.mujoco_renderer._get_viewer(env._env.render_mode).scn
+        assert scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == reflections and env._max_episode_steps == 7
+        env.close()

@@ -142,20 +142,22 @@ def test_vjepa_image_and_target_paths_and_cosine_head_match(release):
 
 
 def test_release_bf16_numerics_give_their_bf16_encoder_tokens():
-    """Fixture: `artifacts/make_vjepa_release_bf16.py`, at ViT-L's head_dim and token grid. `release_bf16` gives their
-    tokens to the bit on this CPU (two bf16 steps of room for other CPUs' kernels); `fp32` misses them by up to 0.03."""
+    """Fixture: `artifacts/make_vjepa_release_bf16.py`, at ViT-L's head_dim and token grid, made on a CPU with AVX-512
+    BF16, where `release_bf16` gives their tokens to the bit. A CPU without it emulates bf16 matmuls with another
+    rounding (an AVX2 EPYC: 0.01 % of the tokens more than two bf16 steps off, 4-16x less error than fp32), so the
+    test asks for that share, which `fp32` (1.2-1.5 % of them off, by up to 0.03) misses."""
     with safe_open(RELEASE_BF16, "pt") as f:
         saved, spec = {k: f.get_tensor(k) for k in f.keys()}, VJEPASpec(**{k: int(v) for k, v in f.metadata().items()})
     weights = {k.removeprefix("weights."): v for k, v in saved.items() if k.startswith("weights.")}
     frames = saved["frames"].float()  # (T=2, 3, H, W), bf16 values
-    tol = dict(atol=2**-7, rtol=2**-7)
     for numerics in VJEPA_NUMERICS:
         encoder = VJEPAEncoder(spec, numerics).eval()
         encoder.load_state_dict(weights)
         with torch.no_grad():
             image, clip = encoder(frames[:1].transpose(0, 1)[None]), encoder(frames.transpose(0, 1)[None])
         for ours, theirs in ((image[0], saved["image_tokens"]), (clip[0], saved["clip_tokens"])):
+            off = (ours - theirs).abs() > 2**-7 * (1 + theirs.abs())  # two bf16 steps
             if numerics == "release_bf16":
-                torch.testing.assert_close(ours, theirs, **tol)
+                assert off.float().mean() <= 1e-3, f"{off.sum()} of {off.numel()} tokens off"
             else:
-                assert not torch.allclose(ours, theirs, **tol)
+                assert off.float().mean() >= 5e-3
