@@ -10,7 +10,8 @@ renderer are added; they change the pixels, not the view:
   shadows. The shadow map, not the frame size, is what a software renderer pays for: a push-v3 frame costs
   115-160 ms at LeRobot's settings, 104 ms at 128 px with the 4096 map and 28 ms at 128 px without shadows.
 - `multisample`: MuJoCo's 4x multisampling of the offscreen frame (`vis.quality.offsamples`), LeRobot's; off, the
-  edges alias and a software renderer draws a third faster (docs/benchmarks.md measures both).
+  edges alias and a software renderer draws a 128-px frame in half the time (docs/benchmarks.md), at a cost in
+  success to a policy trained on multisampled frames (docs/metaworld.md), so it stays on by default.
 
 Beside them, one cost that changes no pixel is dropped: MuJoCo draws the scene a second time for MetaWorld's four
 reflective materials unless reflections are off (`mjRND_REFLECTION`), and no task's `corner2` view shows one, so
