@@ -12,8 +12,9 @@ every level 1-5. Every row meets the same scenes in every cell (lerobot-eval see
 with each other as each cell pairs with the unperturbed one.
 
 It resumes: each cell's record joins the repo's record (--record, docs/metaworld_robustness.json) as each task's
-sweep finishes, and a rerun, on this machine or a new one, evaluates only the cells missing from it. table.md
-holds every row's LIBERO-Plus-shaped table and the paired tests between rows, with whatever is recorded so far.
+sweep finishes, level 3 over every task first, then the level sweeps; a rerun, on this machine or a new one,
+evaluates only the cells missing from it. table.md holds every row's LIBERO-Plus-shaped table and the paired tests
+between rows, with whatever is recorded so far.
 """
 
 import argparse
@@ -66,17 +67,18 @@ def sweep_row(row: str, tasks: list[str], root: Path, record: dict, record_path:
     out, checkpoint = root / row / "robustness", root / row / mt10.CHECKPOINT
     restore(record.setdefault(row, {}), out, checkpoint)
     deploy = ["--policy.deploy_only=true"] if row.startswith("jepa_wam") else []
-    for task in tasks:
-        for dimensions, levels in SWEEPS:
+    # Level 3 over every task first: the headline table fills before the level sweeps start.
+    for dimensions, levels in SWEEPS:
+        for task in tasks:
             run_cli([str(BIN / "jepawam-robustness"), "--env.type=jepawam_metaworld", f"--env.task={task}",
                      f"--policy.path={checkpoint}", *deploy, *mt10.EVAL_BATCH[row], f"--eval.n_episodes={EPISODES}",
                      f"--seed={EVAL_SEED}", f"--dimensions={dimensions}", f"--levels={levels}",
                      "--videos_per_cell=0", "--shard=1/1", f"--output_dir={out}"], root / row / "robustness.log")
-        for path in sorted((out / "cells" / task).glob("*.json")):
-            got = json.loads(path.read_text())
-            key = cell_key(got["task"], got["dimension"], got["level"])
-            record[row][key] = {k: v for k, v in got.items() if k != "video_paths"}
-        mt10.write_record(record_path, record)
+            for path in sorted((out / "cells" / task).glob("*.json")):
+                got = json.loads(path.read_text())
+                key = cell_key(got["task"], got["dimension"], got["level"])
+                record[row][key] = {k: v for k, v in got.items() if k != "video_paths"}
+            mt10.write_record(record_path, record)
 
 
 def successes(row_record: dict, tasks: list[str], dimension: str, level: int) -> list[bool] | None:
