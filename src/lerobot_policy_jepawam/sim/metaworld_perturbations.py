@@ -42,7 +42,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from lerobot_policy_jepawam.sim.tasks import PERTURBATIONS
+from lerobot_policy_jepawam.sim.tasks import PERTURBATIONS, band
 
 # Per-level upper bounds of each band: level L draws in (bound[L-2], bound[L-1]], level 1 in (bound[0]/2, bound[0]].
 CAMERA_BANDS = {"azimuth": (6.0, 12.0, 18.0, 24.0, 30.0), "elevation": (3.0, 6.0, 9.0, 12.0, 15.0),
@@ -79,12 +79,6 @@ _TABLE = ((-0.62, 0.28), (0.62, 0.95))  # table top x, y inside its retaining wa
 _HIDDEN = 3  # a geom group MuJoCo's default visual options leave undrawn
 _IMAGENET_C_SIZE = 224
 _ZOOMS = 10  # zoomed copies averaged by zoom blur
-
-
-def _band(rng: np.random.Generator, bounds, level: int, signed: bool = True) -> float:
-    low = bounds[level - 2] if level > 1 else bounds[0] / 2
-    value = rng.uniform(low, bounds[level - 1])
-    return value * rng.choice((-1.0, 1.0)) if signed else value
 
 
 def _rotation(axis, angle: float) -> np.ndarray:
@@ -128,7 +122,7 @@ class MetaworldPerturbation(gym.Wrapper):
             _repaint(mw.model, defaults, rng, level)
         elif self.dimension == "noise":
             name = list(NOISE)[rng.integers(len(NOISE))]
-            self._corrupt = _corruption(name, _band(rng, SEVERITIES, level, signed=False), rng, seed, self._size)
+            self._corrupt = _corruption(name, band(rng, SEVERITIES, level, signed=False), rng, seed, self._size)
         elif self.dimension == "layout":
             _place_distractors(mw, defaults, rng, level)
             # MetaWorld redraws its positions until they suit the task (objects far enough apart), so for this
@@ -241,16 +235,16 @@ def _move_camera(model, defaults: dict, rng, level: int) -> None:
     target = pos + forward * (defaults["table_top"] - pos[2]) / forward[2]
     offset = pos - target
     # Turning the camera and its offset from the target together keeps the target on its optical axis.
-    turn = (_rotation([0.0, 0.0, 1.0], np.radians(_band(rng, CAMERA_BANDS["azimuth"], level)))
-            @ _rotation(np.cross(offset, [0.0, 0.0, 1.0]), np.radians(_band(rng, CAMERA_BANDS["elevation"], level))))
-    model.cam_pos[camera] = target + (1.0 + _band(rng, CAMERA_BANDS["distance"], level)) * turn @ offset
+    turn = (_rotation([0.0, 0.0, 1.0], np.radians(band(rng, CAMERA_BANDS["azimuth"], level)))
+            @ _rotation(np.cross(offset, [0.0, 0.0, 1.0]), np.radians(band(rng, CAMERA_BANDS["elevation"], level))))
+    model.cam_pos[camera] = target + (1.0 + band(rng, CAMERA_BANDS["distance"], level)) * turn @ offset
     turned = np.zeros(4)
     mujoco.mju_mat2Quat(turned, (turn @ frame).ravel())
     model.cam_quat[camera] = turned
 
 
 def _displaced_hand(mw, default: np.ndarray, rng, level: int) -> np.ndarray:
-    radius = _band(rng, ROBOT_BAND, level, signed=False)
+    radius = band(rng, ROBOT_BAND, level, signed=False)
     while True:  # every task's start leaves the widest band room on some side within MetaWorld's bounds
         heading, pitch = rng.uniform(0.0, 2 * np.pi), rng.uniform(-np.pi / 6, np.pi / 6)
         hand = default + radius * np.array([np.cos(pitch) * np.cos(heading), np.cos(pitch) * np.sin(heading),
@@ -260,12 +254,12 @@ def _displaced_hand(mw, default: np.ndarray, rng, level: int) -> np.ndarray:
 
 
 def _relight(model, defaults: dict, rng, level: int) -> None:
-    scale = 1.0 + _band(rng, LIGHT_BANDS["intensity"], level)
+    scale = 1.0 + band(rng, LIGHT_BANDS["intensity"], level)
     heading = rng.uniform(0.0, 2 * np.pi)
     turn = _rotation([np.cos(heading), np.sin(heading), 0.0],
-                     np.radians(_band(rng, LIGHT_BANDS["tilt"], level, signed=False)))
+                     np.radians(band(rng, LIGHT_BANDS["tilt"], level, signed=False)))
     hue = rng.uniform(0.0, 1.0, 3)
-    tint = 1.0 - _band(rng, LIGHT_BANDS["tint"], level, signed=False) * (1.0 - hue / hue.max())
+    tint = 1.0 - band(rng, LIGHT_BANDS["tint"], level, signed=False) * (1.0 - hue / hue.max())
     light, head = defaults["light"], defaults["headlight"]
     model.light_dir[:] = light["dir"] @ turn.T
     model.light_diffuse[:] = light["diffuse"] * scale * tint
@@ -275,7 +269,7 @@ def _relight(model, defaults: dict, rng, level: int) -> None:
 
 
 def _repaint(model, defaults: dict, rng, level: int) -> None:
-    share = _band(rng, BACKGROUND_COLOUR, level, signed=False)
+    share = band(rng, BACKGROUND_COLOUR, level, signed=False)
     for i, surface in enumerate(_SURFACES):
         d = defaults["surfaces"][surface]
         material = int(rng.choice(d["patterns"])) if i < BACKGROUND_TEXTURED[level - 1] else d["material"]
@@ -295,7 +289,7 @@ def _beyond_the_box(mw, rng, level: int) -> np.ndarray:
     low, high = mw._random_reset_space.low, mw._random_reset_space.high
     axes = np.flatnonzero((np.arange(low.size) % 3 < 2) & (high > low))
     room_low, room_high = (bound[axes % 3] for bound in _reachable(mw))
-    beyond = _band(rng, LAYOUT_BAND, level, signed=False)
+    beyond = band(rng, LAYOUT_BAND, level, signed=False)
     while True:  # every task's box leaves the widest band room on some side (checked on all fifty)
         vec = rng.uniform(low, high)
         vec[axes] = rng.uniform(low[axes] - beyond, high[axes] + beyond)

@@ -27,7 +27,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, PERTURBATIONS, check_perturbation
+from lerobot_policy_jepawam.sim.tasks import CAMERA_NAMES, PERTURBATIONS, band, check_perturbation
 
 # Per-level upper bounds of each band; level L draws magnitudes in (bound[L-2], bound[L-1]], level 1 in
 # (bound[0]/2, bound[0]].
@@ -75,12 +75,6 @@ _PATTERNS = (mujoco.mjtBuiltin.mjBUILTIN_CHECKER, mujoco.mjtBuiltin.mjBUILTIN_GR
 _RGB = int(mujoco.mjtTextureRole.mjTEXROLE_RGB)
 
 
-def _band(rng: np.random.Generator, bounds, level: int, signed: bool = True) -> float:
-    low = bounds[level - 2] if level > 1 else bounds[0] / 2
-    value = rng.uniform(low, bounds[level - 1])
-    return value * rng.choice((-1.0, 1.0)) if signed else value
-
-
 class Perturbation:
     """One dimension at one level for one env; `reset` draws an episode's perturbation from its seed."""
 
@@ -105,9 +99,9 @@ class Perturbation:
         defaults = self._defaults[env.current]
         if self.dimension == "camera":
             env.camera_poses = {
-                name: (azimuth + _band(rng, CAMERA_BANDS["azimuth"], level),
-                       elevation + _band(rng, CAMERA_BANDS["elevation"], level),
-                       distance * (1.0 + _band(rng, CAMERA_BANDS["distance"], level)))
+                name: (azimuth + band(rng, CAMERA_BANDS["azimuth"], level),
+                       elevation + band(rng, CAMERA_BANDS["elevation"], level),
+                       distance * (1.0 + band(rng, CAMERA_BANDS["distance"], level)))
                 for name, (azimuth, elevation, distance) in env.default_camera_poses.items()
             }
         elif self.dimension == "robot":
@@ -204,10 +198,10 @@ def _read_defaults(model) -> dict:
 
 
 def _relight(model, defaults: dict, rng, level: int) -> None:
-    scale = 1.0 + _band(rng, LIGHT_BANDS["intensity"], level)
-    tilt, heading = np.radians(_band(rng, LIGHT_BANDS["tilt"], level, signed=False)), rng.uniform(0, 2 * np.pi)
+    scale = 1.0 + band(rng, LIGHT_BANDS["intensity"], level)
+    tilt, heading = np.radians(band(rng, LIGHT_BANDS["tilt"], level, signed=False)), rng.uniform(0, 2 * np.pi)
     hue = rng.uniform(0.0, 1.0, 3)
-    tint = 1.0 - _band(rng, LIGHT_BANDS["tint"], level, signed=False) * (1.0 - hue / hue.max())
+    tint = 1.0 - band(rng, LIGHT_BANDS["tint"], level, signed=False) * (1.0 - hue / hue.max())
     light, head = defaults["light"], defaults["headlight"]
     model.light_dir[:] = [np.sin(tilt) * np.cos(heading), np.sin(tilt) * np.sin(heading), -np.cos(tilt)]
     model.light_diffuse[:] = light["diffuse"] * scale * tint
@@ -229,7 +223,7 @@ def _repaint(model, defaults: dict, rng, level: int) -> None:
 def _displace_gripper(sim, rng, level: int) -> None:
     """Drive the mocap target to a displaced start, up first so that the fingers clear the block, letting the arm
     settle after each move as Fetch's own setup does."""
-    radius, heading = _band(rng, ROBOT_BAND, level, signed=False), rng.uniform(0, 2 * np.pi)
+    radius, heading = band(rng, ROBOT_BAND, level, signed=False), rng.uniform(0, 2 * np.pi)
     lift = rng.uniform(0.25, 0.5) * ROBOT_BAND[level - 1]
     at_reset = sim.data.mocap_pos[0].copy()  # the reset leaves the mocap at its XML position
     sim._utils.reset_mocap2body_xpos(sim.model, sim.data)

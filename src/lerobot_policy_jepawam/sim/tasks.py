@@ -40,6 +40,14 @@ def check_perturbation(dimension: str | None, level: int, levels: tuple[int, ...
         raise ValueError("`env.perturbation_level` needs `env.perturbation` (e.g. --env.perturbation=light)")
 
 
+def band(rng: np.random.Generator, bounds, level: int, signed: bool = True) -> float:
+    """A draw from level `level`'s band of `bounds` (the upper edge of each level's band; level 1 starts at half the
+    first), with a random sign when `signed`: both envs' perturbations grade their parameters this way."""
+    low = bounds[level - 2] if level > 1 else bounds[0] / 2
+    value = rng.uniform(low, bounds[level - 1])
+    return value * rng.choice((-1.0, 1.0)) if signed else value
+
+
 def _toward(target: np.ndarray, grip: np.ndarray, gain: float = 1.0) -> np.ndarray:
     return np.clip(gain * (target - grip) / STEP, -1.0, 1.0)
 
