@@ -8,11 +8,13 @@ Each row is a checkpoint of the MT10 table (`python -m benchmarks.metaworld_mt10
 `--mt10_dir` lacks it, and checked against the recorded digest). It is swept by `jepawam-robustness
 --env.type=jepawam_metaworld` on the MT10 tasks jepa_wam solves at least 80 % of the time unperturbed (its MT10
 record), 20 episodes per task and cell from the MT10 eval seed: every dimension at level 3, and camera and light at
-every level 1-5. Every row meets the same scenes in every cell (lerobot-eval seeds episode i alike), so rows pair
-with each other as each cell pairs with the unperturbed one.
+every level 1-5. Every row meets the same scenes and the same sampling seed in every cell, so rows pair with each
+other as each cell pairs with the unperturbed one.
 
 It resumes: each cell's record joins the repo's record (--record, docs/metaworld_robustness.json) as each task's
-sweep finishes, level 3 over every task first, then the level sweeps; a rerun, on this machine or a new one,
+cells finish. The rows are trained first, then swept stage by stage, every task and row in a stage before the next:
+robot init and background at level 3 (the paper's comparison), the other five at level 3, then camera and light at
+levels 1-5. A rerun, on this machine or a new one,
 evaluates only the cells missing from it. table.md holds every row's LIBERO-Plus-shaped table and the paired tests
 between rows, with whatever is recorded so far.
 """
@@ -35,7 +37,11 @@ RECORD = Path(__file__).parents[1] / "docs" / "metaworld_robustness.json"
 ROWS = ("jepa_wam", "jepa_wam_lambda0", "act")
 EPISODES = 20
 SOLVED = 0.8  # a task is swept where jepa_wam's MT10 row solves at least this share unperturbed
-SWEEPS = ((",".join(PERTURBATIONS), "3"), ("camera,light", "1,2,3,4,5"))
+# The paper's comparison first: JEPA-WAM's gain on λ_wm = 0 sits in robot init and background, so every row has those
+# over every task, then the other five at level 3 (the headline table), then camera and light at every level.
+GAINS = ("robot", "background")
+SWEEPS = ((",".join(GAINS), "3"), (",".join(d for d in PERTURBATIONS if d not in GAINS), "3"),
+          ("camera,light", "1,2,3,4,5"))
 COLUMNS = dict(zip(PERTURBATIONS, ("Cam.", "Rob.", "Lang.", "Lit.", "Back.", "Noi.", "Lay."), strict=True))
 PAPER = {  # Table "Category-wise ablation on LIBERO-Plus", in COLUMNS' order, then Avg.
     "JEPA-WAM": (79.2, 59.2, 68.2, 93.3, 94.6, 83.6, 76.1, 79.2),
@@ -63,22 +69,27 @@ def restore(row_record: dict, out: Path, checkpoint: Path) -> None:
             path.write_text(json.dumps(record | {"policy": str(checkpoint.resolve())}, indent=1) + "\n")
 
 
-def sweep_row(row: str, tasks: list[str], root: Path, record: dict, record_path: Path) -> None:
-    out, checkpoint = root / row / "robustness", root / row / mt10.CHECKPOINT
-    restore(record.setdefault(row, {}), out, checkpoint)
-    deploy = ["--policy.deploy_only=true"] if row.startswith("jepa_wam") else []
-    # Level 3 over every task first: the headline table fills before the level sweeps start.
+def sweep(rows: list[str], tasks: list[str], root: Path, record: dict, record_path: Path) -> None:
+    """Each sweep stage task by task, every row on a task, each (row, task)'s cells joining the record and the table as
+    they finish."""
+    for row in rows:
+        restore(record.setdefault(row, {}), root / row / "robustness", root / row / mt10.CHECKPOINT)
     for dimensions, levels in SWEEPS:
-        for task in tasks:
-            run_cli([str(BIN / "jepawam-robustness"), "--env.type=jepawam_metaworld", f"--env.task={task}",
-                     f"--policy.path={checkpoint}", *deploy, *mt10.EVAL_BATCH[row], f"--eval.n_episodes={EPISODES}",
-                     f"--seed={EVAL_SEED}", f"--dimensions={dimensions}", f"--levels={levels}",
-                     "--videos_per_cell=0", "--shard=1/1", f"--output_dir={out}"], root / row / "robustness.log")
-            for path in sorted((out / "cells" / task).glob("*.json")):
-                got = json.loads(path.read_text())
-                key = cell_key(got["task"], got["dimension"], got["level"])
-                record[row][key] = {k: v for k, v in got.items() if k != "video_paths"}
-            mt10.write_record(record_path, record)
+        for task in tasks:  # every row on a task before the next: a cut-off stage still pairs the rows task by task
+            for row in rows:
+                out, checkpoint = root / row / "robustness", root / row / mt10.CHECKPOINT
+                deploy = ["--policy.deploy_only=true"] if row.startswith("jepa_wam") else []
+                run_cli([str(BIN / "jepawam-robustness"), "--env.type=jepawam_metaworld", f"--env.task={task}",
+                         f"--policy.path={checkpoint}", *deploy, *mt10.EVAL_BATCH[row],
+                         f"--eval.n_episodes={EPISODES}", f"--seed={EVAL_SEED}", f"--dimensions={dimensions}",
+                         f"--levels={levels}", "--videos_per_cell=0", "--shard=1/1", f"--output_dir={out}"],
+                        root / row / "robustness.log")
+                for path in sorted((out / "cells" / task).glob("*.json")):
+                    got = json.loads(path.read_text())
+                    key = cell_key(got["task"], got["dimension"], got["level"])
+                    record[row][key] = {k: v for k, v in got.items() if k != "video_paths"}
+                mt10.write_record(record_path, record)
+                (root / "robustness_table.md").write_text(table(record, rows, tasks))
 
 
 def successes(row_record: dict, tasks: list[str], dimension: str, level: int) -> list[bool] | None:
@@ -143,8 +154,7 @@ def main() -> None:
     record = mt10.read_record(args.record)
     for row in rows:
         mt10.run(args.mt10_dir, [row], 0.0, args.mt10_record)  # the row's checkpoint, trained again if need be
-        sweep_row(row, tasks, args.mt10_dir, record, args.record)
-        (args.mt10_dir / "robustness_table.md").write_text(table(record, rows, tasks))
+    sweep(rows, tasks, args.mt10_dir, record, args.record)
     print((args.mt10_dir / "robustness_table.md").read_text())
 
 

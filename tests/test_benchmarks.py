@@ -418,10 +418,16 @@ def test_metaworld_robustness_records_each_task_and_resumes_from_the_record(tmp_
     monkeypatch.setattr(bench, "run_cli", fake_cli)
     record_path = tmp_path / "record.json"
     record = {}
-    bench.sweep_row("jepa_wam", ["a-v3"], tmp_path / "mt10", record, record_path)
-    assert [c["levels"] for c in calls] == ["3", "1,2,3,4,5"] and calls[0]["policy.deploy_only"] == "true"
+    bench.sweep(["jepa_wam", "act"], ["a-v3", "c-v3"], tmp_path / "mt10", record, record_path)
+    # Stage by stage, robot init and background first; in a stage, task by task with every row on it.
+    assert [(c["dimensions"], c["levels"], c["env.task"], c["policy.path"].split("/")[-5]) for c in calls] == [
+        (dims, levels, task, row) for dims, levels in [
+            ("robot,background", "3"), ("camera,language,light,noise,layout", "3"), ("camera,light", "1,2,3,4,5")]
+        for task in ("a-v3", "c-v3") for row in ("jepa_wam", "act")]
+    assert calls[0]["policy.deploy_only"] == "true" and "policy.deploy_only" not in calls[1]
+    assert (tmp_path / "mt10" / "robustness_table.md").is_file()
     saved = json.loads(record_path.read_text())["jepa_wam"]
-    assert len(saved) == 1 + len(PERTURBATIONS) + 2 * 4 and "video_paths" not in saved["a-v3/camera_3"]
+    assert len(saved) == 2 * (1 + len(PERTURBATIONS) + 2 * 4) and "video_paths" not in saved["a-v3/camera_3"]
     assert saved["a-v3/light_5"]["successes"].count(True) == 5
     # A new machine: the record's cells come back as the CLI's records, naming its own checkpoint.
     other = tmp_path / "other"

@@ -319,6 +319,33 @@ def test_a_rerun_evaluates_only_the_cells_not_recorded(tmp_path, evaluations):
     assert sweep(_config(out)) == (0, 14) and evaluations == []  # all recorded: not even the policy loads
 
 
+def test_a_cell_draws_the_same_sampling_noise_whichever_cells_ran_before_it(tmp_path, monkeypatch):
+    """The real `evaluate_cell`, LeRobot's loop replaced by one whose episodes succeed as the policy's noise falls:
+    a cell's episodes are the same first in the process, after others, or in another shard."""
+    from types import SimpleNamespace
+
+    import lerobot.envs.factory
+    import lerobot.scripts.lerobot_eval
+
+    from lerobot_policy_jepawam.cli.robustness import evaluate_cell
+
+    def eval_policy_all(envs, policy, env_pre, env_post, pre, post, n_episodes, **kwargs):
+        noise = torch.rand(n_episodes)  # what a flow-matching policy draws from torch's global stream
+        return {"per_task": [{"metrics": {"successes": (noise < 0.5).tolist()}}]}
+
+    monkeypatch.setattr(lerobot.envs.factory, "make_env", lambda *args, **kwargs: None)
+    monkeypatch.setattr(lerobot.scripts.lerobot_eval, "eval_policy_all", eval_policy_all)
+    cfg = _config(tmp_path, n_episodes=16)
+    loaded = SimpleNamespace(policy=SimpleNamespace(config=SimpleNamespace(device="cpu")), env_preprocessor=None,
+                             env_postprocessor=None, preprocessor=None, postprocessor=None)
+    first, later = cfg.cells[3], cfg.cells[9]
+    alone = evaluate_cell(cfg, loaded, later)
+    torch.rand(5)  # whatever the process drew meanwhile
+    evaluate_cell(cfg, loaded, first)
+    assert evaluate_cell(cfg, loaded, later) == alone
+    assert evaluate_cell(_config(tmp_path, n_episodes=16, seed=7), loaded, later) != alone  # the seed decides
+
+
 def test_merged_shards_report_what_one_unsharded_run_reports(tmp_path, evaluations):
     from lerobot_policy_jepawam.cli.robustness import sweep
     from lerobot_policy_jepawam.cli.robustness_reports import markdown, read_records, summarize
