@@ -131,6 +131,14 @@ def table(record: dict, rows: list[str], tasks: list[str]) -> str:
             only_a, only_b, p = mcnemar(a, b)
             cells.append(f"{only_a} / {only_b}, p {p:.2g}")
         lines.append(f"| solved by {rows[0]} only / by {other} only, exact McNemar p | " + " | ".join(cells) + " |")
+    lines += ["", f"Per task, episodes solved of {EPISODES} at level 3 (– not yet):", "",
+              "| task | row | ID | " + " | ".join(COLUMNS.values()) + " |", "|---" * (len(PERTURBATIONS) + 3) + "|"]
+    level_3 = [("none", 0), *((d, 3) for d in PERTURBATIONS)]
+    for task in tasks:
+        for row in rows:
+            got = [record.get(row, {}).get(cell_key(task, d, lvl)) for d, lvl in level_3]
+            lines.append(f"| {task} | {row} | " + " | ".join("–" if r is None else str(sum(r["successes"]))
+                                                           for r in got) + " |")
     lines += ["", "| row | dimension | " + " | ".join(f"level {lvl}" for lvl in range(1, 6)) + " |",
               "|---" * 7 + "|"]
     for row in rows:

@@ -438,6 +438,7 @@ def test_metaworld_robustness_records_each_task_and_resumes_from_the_record(tmp_
     text = bench.table({"jepa_wam": saved}, ["jepa_wam", "act"], ["a-v3"])
     assert "| jepa_wam | 0 [0–16] | 15 [5–36] |" in text  # ID: level 0 solves none of 20; camera 3: 3 of 20
     assert "not yet" in text and "79.2" in text
+    assert "| a-v3 | jepa_wam | 0 | 3 | 3 | 3 | 3 | 3 | 3 | 3 |" in text and "| a-v3 | act | – | – |" in text
 
 
 def test_lambda_seeds_pair_both_rows_per_seed_and_pooled_and_resume(tmp_path, monkeypatch):

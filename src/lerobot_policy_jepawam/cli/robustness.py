@@ -9,8 +9,8 @@ evaluation loop (`lerobot_eval.eval_policy_all`) on every cell: a (task, dimensi
 `--dimensions` x `--levels`, plus each task's in-distribution cell (dimension "none", level 0). Levels are the env's
 own (`--env.type=jepawam_fetch`, the default: 1-3, sim/perturbations.py; `jepawam_metaworld`: 1-5,
 sim/metaworld_perturbations.py); `--levels` defaults to all of them. Every cell starts at the same seed, so episode k
-meets the same scene in every cell, and each cell draws the policy's sampling noise from that seed afresh, so only
-the perturbation differs: the comparison is paired, and a cell records the same episodes in any shard or resume.
+meets the same scene in every cell, and each cell seeds torch's generator from it afresh, so only the perturbation
+differs: the comparison is paired, and a cell records the same episodes in any shard or resume.
 
 Each cell's result is its own record, written as the cell finishes: `DIR/cells/<task>/<cell>.json` (`<cell>`:
 `in_distribution` or `<dimension>_<level>`) with its per-episode successes, rate, seconds, seed, episodes, policy and
@@ -196,8 +196,8 @@ def evaluate_cell(cfg: RobustnessConfig, loaded: SimpleNamespace, cell: Cell) ->
     from lerobot.utils.random_utils import set_seed
 
     envs = make_env(cell_env(cfg.env, cell), n_envs=cfg.eval.batch_size, use_async_envs=cfg.eval.use_async_envs)
-    # Every cell draws the sampler's noise from the seed, as its scenes: a cell's episodes are the same whichever
-    # cells ran before it in the process, so a shard, a resumed sweep and an unsharded one record the same cell.
+    # A policy sampling from torch's global stream (LeRobot's diffusion; jepa_wam seeds each episode's noise itself)
+    # draws the same noise in a cell whichever cells ran before it, so a shard, a resume and a whole sweep agree.
     set_seed(cfg.seed)
     device_type = torch.device(loaded.policy.config.device).type
     with torch.no_grad(), torch.autocast(device_type) if cfg.policy.use_amp else nullcontext():
