@@ -14,9 +14,9 @@ other as each cell pairs with the unperturbed one.
 It resumes: each cell's record joins the repo's record (--record, docs/metaworld_robustness.json) as each task's
 cells finish. The rows are trained first, then swept stage by stage, every task and row in a stage before the next:
 robot init and background at level 3 (the paper's comparison), the other five at level 3, then camera and light at
-levels 1-5. A rerun, on this machine or a new one,
-evaluates only the cells missing from it. table.md holds every row's LIBERO-Plus-shaped table and the paired tests
-between rows, with whatever is recorded so far.
+levels 1-5. A rerun, on this machine or a new one, evaluates only the cells missing from it.
+`--mt10_dir`/robustness_table.md holds every row's LIBERO-Plus-shaped table, the paired tests between rows and each
+task's cells, with whatever is recorded so far.
 """
 
 import argparse
