@@ -42,6 +42,7 @@ SOLVED = 0.8  # a task is swept where jepa_wam's MT10 row solves at least this s
 GAINS = ("robot", "background")
 SWEEPS = ((",".join(GAINS), "3"), (",".join(d for d in PERTURBATIONS if d not in GAINS), "3"),
           ("camera,light", "1,2,3,4,5"))
+LEVEL_3 = [("none", 0), *((d, 3) for d in PERTURBATIONS)]  # the headline table's cells, ID first
 COLUMNS = dict(zip(PERTURBATIONS, ("Cam.", "Rob.", "Lang.", "Lit.", "Back.", "Noi.", "Lay."), strict=True))
 PAPER = {  # Table "Category-wise ablation on LIBERO-Plus", in COLUMNS' order, then Avg.
     "JEPA-WAM": (79.2, 59.2, 68.2, 93.3, 94.6, 83.6, 76.1, 79.2),
@@ -123,7 +124,7 @@ def table(record: dict, rows: list[str], tasks: list[str]) -> str:
         lines += ["", f"| {rows[0]} against {other}, same episodes | " + " | ".join(
             ["ID", *COLUMNS.values()]) + " |", "|---" * (len(PERTURBATIONS) + 2) + "|"]
         cells = []
-        for dimension, level in [("none", 0), *((d, 3) for d in PERTURBATIONS)]:
+        for dimension, level in LEVEL_3:
             a, b = (successes(record.get(r, {}), tasks, dimension, level) for r in (rows[0], other))
             if a is None or b is None:
                 cells.append("not yet")
@@ -133,10 +134,9 @@ def table(record: dict, rows: list[str], tasks: list[str]) -> str:
         lines.append(f"| solved by {rows[0]} only / by {other} only, exact McNemar p | " + " | ".join(cells) + " |")
     lines += ["", f"Per task, episodes solved of {EPISODES} at level 3 (– not yet):", "",
               "| task | row | ID | " + " | ".join(COLUMNS.values()) + " |", "|---" * (len(PERTURBATIONS) + 3) + "|"]
-    level_3 = [("none", 0), *((d, 3) for d in PERTURBATIONS)]
     for task in tasks:
         for row in rows:
-            got = [record.get(row, {}).get(cell_key(task, d, lvl)) for d, lvl in level_3]
+            got = [record.get(row, {}).get(cell_key(task, d, lvl)) for d, lvl in LEVEL_3]
             lines.append(f"| {task} | {row} | " + " | ".join("–" if r is None else str(sum(r["successes"]))
                                                            for r in got) + " |")
     lines += ["", "| row | dimension | " + " | ".join(f"level {lvl}" for lvl in range(1, 6)) + " |",
